@@ -1,0 +1,1 @@
+"""The Smits reflection model: parameters, lobes, kernels, layering."""

@@ -1,0 +1,529 @@
+"""Numba kernels: eval, pdf and sample of a lobe set (DESIGN §3).
+
+The kernels work on structure-of-arrays inputs (separate x, y, z arrays) and a
+field array ``F`` of shape (rows, P) laid out as in :mod:`.layout`; P is 1
+when one lobe set is shared by the whole batch and N when every point has its
+own. They are compiled for float32 (the default) and float64 (reference work).
+
+One lobe, one place: each lobe kind has a value function and a pdf function
+next to its sampler. The per-point loop (:func:`eval_pdf_points`) serves
+every case.
+
+``exp_neg`` is an inlined polynomial exp for non-positive arguments: pip's
+numba has no vectorized ``exp`` (no SVML), and this one vectorizes.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+from usdsmits.model import layout as L
+
+__all__ = [
+    "exp_neg",
+    "eval_pdf_points",
+    "sample_points",
+    "albedo_points",
+]
+
+INV_PI = 1.0 / math.pi
+INV_2PI = 0.5 / math.pi
+TWO_PI = 2.0 * math.pi
+LOG2E = 1.4426950408889634
+LN2 = 0.6931471805599453
+DIFFUSE_AVERAGE = 20.0 / 21.0  # ∫(1 − (1 − μ)⁵)·2μ dμ
+
+_jit = dict(cache=True, nogil=True, fastmath=True, error_model="numpy")
+_SLOT_KIND = np.array(L.SLOT_KIND, dtype=np.int32)
+
+
+@numba.njit(**_jit)
+def exp_neg(x):
+    """exp(x) for x ≤ 0 (clamped at −87), relative error below 1e-8."""
+    x = min(max(x, -87.0), 0.0)
+    t = x * LOG2E
+    n = math.floor(t + 0.5)
+    y = (t - n) * LN2
+    p = 1.0 + y * (1.0 + y * (0.5 + y * (1.0 / 6.0 + y * (1.0 / 24.0 + y * (
+        1.0 / 120.0 + y * (1.0 / 720.0 + y * (1.0 / 5040.0)))))))
+    m = int(-n)
+    s = 1.0
+    s *= 0.5 if m & 1 else 1.0
+    s *= 0.25 if m & 2 else 1.0
+    s *= 0.0625 if m & 4 else 1.0
+    s *= 0.00390625 if m & 8 else 1.0
+    s *= 1.52587890625e-05 if m & 16 else 1.0
+    s *= 2.3283064365386963e-10 if m & 32 else 1.0
+    s *= 5.421010862427522e-20 if m & 64 else 1.0
+    return p * s
+
+
+@numba.njit(**_jit)
+def pow5(x):
+    x2 = x * x
+    return x2 * x2 * x
+
+
+@numba.njit(**_jit)
+def table_lookup(tab, coord, mu):
+    """Bilinear lookup of a (log p, √μ) table; ``coord`` is the fractional p row."""
+    n_p, n_x = tab.shape
+    c = min(max(coord, 0.0), n_p - 1.000001)
+    jp = int(c)
+    g = c - jp
+    x = math.sqrt(min(max(mu, 0.0), 1.0)) * (n_x - 1)
+    ix = min(int(x), n_x - 2)
+    f = x - ix
+    lo = tab[jp, ix] * (1.0 - f) + tab[jp, ix + 1] * f
+    hi = tab[jp + 1, ix] * (1.0 - f) + tab[jp + 1, ix + 1] * f
+    return lo * (1.0 - g) + hi * g
+
+
+# --- diffuse -----------------------------------------------------------------
+
+@numba.njit(**_jit)
+def diffuse_factor(mo, mi):
+    """(1 − (1 − μo)⁵)(1 − (1 − μi)⁵) · μi/π, and μi/π; zero below either horizon."""
+    if mo <= 0.0 or mi <= 0.0:
+        return 0.0, 0.0
+    go = 1.0 - pow5(1.0 - mo)
+    gi = 1.0 - pow5(1.0 - mi)
+    k = mi * INV_PI
+    return go * gi * k, k
+
+
+@numba.njit(**_jit)
+def cosine_pdf(mi):
+    return mi * INV_PI if mi > 0.0 else 0.0
+
+
+@numba.njit(**_jit)
+def sample_cosine(u1, u2, nx, ny, nz):
+    """Cosine-weighted direction around n (Malley)."""
+    r = math.sqrt(u1)
+    phi = TWO_PI * u2
+    lx = r * math.cos(phi)
+    ly = r * math.sin(phi)
+    lz = math.sqrt(max(0.0, 1.0 - u1))
+    ax, ay, az, bx, by, bz = basis(nx, ny, nz)
+    return (lx * ax + ly * bx + lz * nx, lx * ay + ly * by + lz * ny, lx * az + ly * bz + lz * nz)
+
+
+@numba.njit(**_jit)
+def basis(nx, ny, nz):
+    """An orthonormal pair perpendicular to n (Duff et al. 2017)."""
+    sign = 1.0 if nz >= 0.0 else -1.0
+    a = -1.0 / (sign + nz)
+    b = nx * ny * a
+    return (1.0 + sign * nx * nx * a, sign * b, -sign * nx, b, sign + ny * ny * a, -ny)
+
+
+# --- reflected highlight: normalized Gaussian dBRDF ---------------------------
+
+@numba.njit(**_jit)
+def gaussian_d(p_t, p_b, ht, hb):
+    """Anisotropic Gaussian D normalized so that ∫D·(n·h) dωh = 1 exactly."""
+    e = p_t * ht * ht + p_b * hb * hb
+    s2 = ht * ht + hb * hb
+    pg = math.sqrt(p_t * p_b)
+    q = (e + pg * 1e-12) / (s2 + 1e-12)
+    return pg * exp_neg(-e) * INV_PI / (1.0 - exp_neg(-q))
+
+
+@numba.njit(**_jit)
+def highlight_eval(p_t, p_b, coord, norm_tab, nx, ny, nz, tx, ty, tz, wox, woy, woz, wix, wiy, wiz):
+    """Normalized lobe G·N(μi)·N(μo)·μi and the Schlick blend (1 − h·wo)⁵."""
+    mo = nx * wox + ny * woy + nz * woz
+    mi = nx * wix + ny * wiy + nz * wiz
+    if mo <= 0.0 or mi <= 0.0:
+        return 0.0, 0.0
+    hx = wox + wix
+    hy = woy + wiy
+    hz = woz + wiz
+    inv = 1.0 / math.sqrt(hx * hx + hy * hy + hz * hz)
+    hx *= inv
+    hy *= inv
+    hz *= inv
+    bx = ny * tz - nz * ty
+    by = nz * tx - nx * tz
+    bz = nx * ty - ny * tx
+    ht = hx * tx + hy * ty + hz * tz
+    hb = hx * bx + hy * by + hz * bz
+    hwo = hx * wox + hy * woy + hz * woz
+    d = gaussian_d(p_t, p_b, ht, hb)
+    g = d / (4.0 * (mi + mo - mi * mo))
+    nn = table_lookup(norm_tab, coord, mi) * table_lookup(norm_tab, coord, mo)
+    return g * nn * mi, pow5(max(0.0, 1.0 - hwo))
+
+
+@numba.njit(**_jit)
+def _half_vector_pdf(p_t, p_b, nx, ny, nz, tx, ty, tz, wox, woy, woz, wx, wy, wz):
+    """Density of w = reflect(wo, h) with h ~ D(h)(n·h), either orientation of h."""
+    hx = wox + wx
+    hy = woy + wy
+    hz = woz + wz
+    l2 = hx * hx + hy * hy + hz * hz
+    if l2 <= 1e-20:
+        return 0.0
+    inv = 1.0 / math.sqrt(l2)
+    hx *= inv
+    hy *= inv
+    hz *= inv
+    hn = hx * nx + hy * ny + hz * nz
+    if hn < 0.0:
+        hx = -hx
+        hy = -hy
+        hz = -hz
+        hn = -hn
+    bx = ny * tz - nz * ty
+    by = nz * tx - nx * tz
+    bz = nx * ty - ny * tx
+    ht = hx * tx + hy * ty + hz * tz
+    hb = hx * bx + hy * by + hz * bz
+    hwo = abs(hx * wox + hy * woy + hz * woz)
+    if hwo <= 1e-12:
+        return 0.0
+    return gaussian_d(p_t, p_b, ht, hb) * hn / (4.0 * hwo)
+
+
+@numba.njit(**_jit)
+def highlight_pdf(p_t, p_b, nx, ny, nz, tx, ty, tz, wox, woy, woz, wix, wiy, wiz):
+    """Density of :func:`sample_highlight`: reflected half-vector samples folded above the horizon."""
+    mi = nx * wix + ny * wiy + nz * wiz
+    if mi <= 0.0:
+        return 0.0
+    direct = _half_vector_pdf(p_t, p_b, nx, ny, nz, tx, ty, tz, wox, woy, woz, wix, wiy, wiz)
+    mx = wix - 2.0 * mi * nx
+    my = wiy - 2.0 * mi * ny
+    mz = wiz - 2.0 * mi * nz
+    folded = _half_vector_pdf(p_t, p_b, nx, ny, nz, tx, ty, tz, wox, woy, woz, mx, my, mz)
+    return direct + folded
+
+
+@numba.njit(**_jit)
+def sample_highlight(p_t, p_b, nx, ny, nz, tx, ty, tz, wox, woy, woz, u1, u2):
+    """h from D(h)(n·h) (exact anisotropic Gaussian), wi = reflect(wo, h), folded above the horizon."""
+    psi = TWO_PI * u1
+    cx = math.sqrt(p_b) * math.cos(psi)
+    cy = math.sqrt(p_t) * math.sin(psi)
+    r = math.sqrt(cx * cx + cy * cy)
+    cphi = cx / r
+    sphi = cy / r
+    q = p_t * cphi * cphi + p_b * sphi * sphi
+    one_minus = 1.0 - exp_neg(-q)
+    u = -math.log(1.0 - u2 * one_minus) / q  # sin²θh, truncated exponential on [0, 1]
+    u = min(max(u, 0.0), 1.0)
+    sh = math.sqrt(u)
+    ch = math.sqrt(1.0 - u)
+    bx = ny * tz - nz * ty
+    by = nz * tx - nx * tz
+    bz = nx * ty - ny * tx
+    hx = sh * (cphi * tx + sphi * bx) + ch * nx
+    hy = sh * (cphi * ty + sphi * by) + ch * ny
+    hz = sh * (cphi * tz + sphi * bz) + ch * nz
+    hwo = hx * wox + hy * woy + hz * woz
+    wx = 2.0 * hwo * hx - wox
+    wy = 2.0 * hwo * hy - woy
+    wz = 2.0 * hwo * hz - woz
+    mi = wx * nx + wy * ny + wz * nz
+    if mi < 0.0:
+        wx -= 2.0 * mi * nx
+        wy -= 2.0 * mi * ny
+        wz -= 2.0 * mi * nz
+    return wx, wy, wz
+
+
+# --- transmitted highlight: normalized cone (von Mises–Fisher) around the refracted direction
+
+@numba.njit(**_jit)
+def transmit_center(eta, nx, ny, nz, wox, woy, woz, mo):
+    """Center of the transmitted lobe and whether it is totally reflected."""
+    if eta == 1.0:
+        return -wox, -woy, -woz, False
+    inv = 1.0 / eta
+    sin2t = (1.0 - mo * mo) * inv * inv
+    if sin2t >= 1.0:
+        return 2.0 * mo * nx - wox, 2.0 * mo * ny - woy, 2.0 * mo * nz - woz, True
+    k = mo * inv - math.sqrt(1.0 - sin2t)
+    return -wox * inv + k * nx, -woy * inv + k * ny, -woz * inv + k * nz, False
+
+
+@numba.njit(**_jit)
+def vmf(kappa, cos_angle):
+    """von Mises–Fisher density with concentration κ = p/2 (same cone rule as the highlights)."""
+    return kappa * INV_2PI / (1.0 - exp_neg(-2.0 * kappa)) * exp_neg(kappa * (cos_angle - 1.0))
+
+
+@numba.njit(**_jit)
+def transmit_value_pdf(p, eta, nx, ny, nz, wox, woy, woz, wix, wiy, wiz):
+    """(lobe value, pdf) of a transmitted highlight; value excludes its Fresnel weight."""
+    mo = nx * wox + ny * woy + nz * woz
+    if mo <= 0.0:
+        return 0.0, 0.0
+    dx, dy, dz, tir = transmit_center(eta, nx, ny, nz, wox, woy, woz, mo)
+    mi = nx * wix + ny * wiy + nz * wiz
+    if (mi > 0.0) != tir or mi == 0.0:
+        return 0.0, 0.0
+    kappa = 0.5 * p
+    value = vmf(kappa, dx * wix + dy * wiy + dz * wiz)
+    mx = wix - 2.0 * mi * nx
+    my = wiy - 2.0 * mi * ny
+    mz = wiz - 2.0 * mi * nz
+    return value, value + vmf(kappa, dx * mx + dy * my + dz * mz)
+
+
+@numba.njit(**_jit)
+def sample_transmit(p, eta, nx, ny, nz, wox, woy, woz, u1, u2):
+    mo = nx * wox + ny * woy + nz * woz
+    dx, dy, dz, tir = transmit_center(eta, nx, ny, nz, wox, woy, woz, max(mo, 0.0))
+    kappa = 0.5 * p
+    c = 1.0 + math.log(u1 + (1.0 - u1) * exp_neg(-2.0 * kappa)) / kappa
+    c = min(max(c, -1.0), 1.0)
+    s = math.sqrt(max(0.0, 1.0 - c * c))
+    phi = TWO_PI * u2
+    ax, ay, az, bx, by, bz = basis(dx, dy, dz)
+    cp = s * math.cos(phi)
+    sp = s * math.sin(phi)
+    wx = cp * ax + sp * bx + c * dx
+    wy = cp * ay + sp * by + c * dy
+    wz = cp * az + sp * bz + c * dz
+    mi = wx * nx + wy * ny + wz * nz
+    if (mi > 0.0) != tir:
+        wx -= 2.0 * mi * nx
+        wy -= 2.0 * mi * ny
+        wz -= 2.0 * mi * nz
+    return wx, wy, wz
+
+
+# --- the lobe set -------------------------------------------------------------
+
+@numba.njit(**_jit)
+def _lobe_weight(kind, F, row, j, mo, coord_fresnel, fresnel_tab):
+    """RGB weight of a slot seen from μo for lobe selection (and transmitted Fresnel)."""
+    cpr = F[row, j]
+    cpg = F[row + 1, j]
+    cpb = F[row + 2, j]
+    car = F[row + 3, j]
+    cag = F[row + 4, j]
+    cab = F[row + 5, j]
+    if mo <= 0.0:
+        return 0.0, 0.0, 0.0
+    if kind == L.KIND_DIFFUSE:
+        k = (1.0 - pow5(1.0 - mo)) * DIFFUSE_AVERAGE
+        return cpr * k + car, cpg * k + cag, cpb * k + cab
+    if kind == L.KIND_HIGHLIGHT:
+        f = pow5(1.0 - mo)
+    elif kind == L.KIND_TRANSMITTED_DIFFUSE:
+        f = 0.0
+    else:
+        f = table_lookup(fresnel_tab, coord_fresnel, mo)
+    return cpr + (car - cpr) * f, cpg + (cag - cpg) * f, cpb + (cab - cpb) * f
+
+
+@numba.njit(**_jit)
+def eval_pdf_point(F, slot_row, slot_frame, norm_tab, fresnel_tab, j,
+                   wox, woy, woz, wix, wiy, wiz):
+    """BSDF·|cos θi| (rgb) and the sampling pdf of one point's lobe set."""
+    fo = F[0, j] * wox + F[1, j] * woy + F[2, j] * woz
+    fi = F[0, j] * wix + F[1, j] * wiy + F[2, j] * wiz
+    sgn = 1.0 if fo >= 0.0 else -1.0
+    base = 0 if fo >= 0.0 else L.SLOTS_PER_FACE
+    same_side = (fo >= 0.0) == (fi >= 0.0)
+    vr = 0.0
+    vg = 0.0
+    vb = 0.0
+    pdf = 0.0
+    total = 0.0
+    for k in range(L.SLOTS_PER_FACE):
+        row = slot_row[base + k]
+        if row < 0:
+            continue
+        fr = slot_frame[base + k]
+        nx = sgn * F[fr, j]
+        ny = sgn * F[fr + 1, j]
+        nz = sgn * F[fr + 2, j]
+        mo = nx * wox + ny * woy + nz * woz
+        mi = nx * wix + ny * wiy + nz * wiz
+        kind = _SLOT_KIND[k]
+        coord = F[row + L.F_TABLE, j]
+        sr, sg, sb = _lobe_weight(kind, F, row, j, mo, coord, fresnel_tab)
+        sel = max((sr + sg + sb) * (1.0 / 3.0), 0.0)
+        total += sel
+        if kind == L.KIND_DIFFUSE:
+            fac, lpdf = diffuse_factor(mo, mi)
+            if same_side:
+                vr += F[row, j] * fac + F[row + 3, j] * lpdf
+                vg += F[row + 1, j] * fac + F[row + 4, j] * lpdf
+                vb += F[row + 2, j] * fac + F[row + 5, j] * lpdf
+            pdf += sel * cosine_pdf(mi)
+        elif kind == L.KIND_HIGHLIGHT:
+            tx = F[fr + 3, j]
+            ty = F[fr + 4, j]
+            tz = F[fr + 5, j]
+            p_t = F[row + L.F_P_T, j]
+            p_b = F[row + L.F_P_B, j]
+            if same_side:
+                lobe, f5 = highlight_eval(p_t, p_b, coord, norm_tab, nx, ny, nz, tx, ty, tz,
+                                          wox, woy, woz, wix, wiy, wiz)
+                vr += lobe * (F[row, j] + (F[row + 3, j] - F[row, j]) * f5)
+                vg += lobe * (F[row + 1, j] + (F[row + 4, j] - F[row + 1, j]) * f5)
+                vb += lobe * (F[row + 2, j] + (F[row + 5, j] - F[row + 2, j]) * f5)
+            if sel > 0.0:
+                pdf += sel * highlight_pdf(p_t, p_b, nx, ny, nz, tx, ty, tz, wox, woy, woz, wix, wiy, wiz)
+        elif kind == L.KIND_TRANSMITTED_DIFFUSE:
+            if (not same_side) and mo > 0.0:
+                k_t = max(-mi, 0.0) * INV_PI
+                vr += F[row, j] * k_t
+                vg += F[row + 1, j] * k_t
+                vb += F[row + 2, j] * k_t
+            pdf += sel * cosine_pdf(-mi)
+        else:
+            p = F[row + L.F_P_T, j]
+            eta = F[row + L.F_ETA, j]
+            value, lpdf = transmit_value_pdf(p, eta, nx, ny, nz, wox, woy, woz, wix, wiy, wiz)
+            tir_side = (mi > 0.0)
+            if tir_side == same_side:
+                vr += value * sr
+                vg += value * sg
+                vb += value * sb
+            pdf += sel * lpdf
+    if total > 0.0:
+        pdf /= total
+    else:
+        pdf = 0.0
+    return vr, vg, vb, pdf
+
+
+@numba.njit(**_jit)
+def sample_point(F, slot_row, slot_frame, norm_tab, fresnel_tab, j, wox, woy, woz, u0, u1, u2):
+    """One sample: (wi, weight rgb, pdf, lobe id)."""
+    fo = F[0, j] * wox + F[1, j] * woy + F[2, j] * woz
+    sgn = 1.0 if fo >= 0.0 else -1.0
+    base = 0 if fo >= 0.0 else L.SLOTS_PER_FACE
+    total = 0.0
+    for k in range(L.SLOTS_PER_FACE):
+        row = slot_row[base + k]
+        if row < 0:
+            continue
+        fr = slot_frame[base + k]
+        mo = sgn * (F[fr, j] * wox + F[fr + 1, j] * woy + F[fr + 2, j] * woz)
+        sr, sg, sb = _lobe_weight(_SLOT_KIND[k], F, row, j, mo, F[row + L.F_TABLE, j], fresnel_tab)
+        total += max((sr + sg + sb) * (1.0 / 3.0), 0.0)
+    if total <= 0.0:
+        return 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, -1
+    target = u0 * total
+    chosen = -1
+    acc = 0.0
+    sel = 0.0
+    for k in range(L.SLOTS_PER_FACE):
+        row = slot_row[base + k]
+        if row < 0:
+            continue
+        fr = slot_frame[base + k]
+        mo = sgn * (F[fr, j] * wox + F[fr + 1, j] * woy + F[fr + 2, j] * woz)
+        sr, sg, sb = _lobe_weight(_SLOT_KIND[k], F, row, j, mo, F[row + L.F_TABLE, j], fresnel_tab)
+        sel = max((sr + sg + sb) * (1.0 / 3.0), 0.0)
+        if sel > 0.0:
+            chosen = k
+            if target < acc + sel:
+                break
+        acc += sel
+    k = chosen
+    row = slot_row[base + k]
+    fr = slot_frame[base + k]
+    nx = sgn * F[fr, j]
+    ny = sgn * F[fr + 1, j]
+    nz = sgn * F[fr + 2, j]
+    kind = _SLOT_KIND[k]
+    if kind == L.KIND_DIFFUSE:
+        wx, wy, wz = sample_cosine(u1, u2, nx, ny, nz)
+    elif kind == L.KIND_TRANSMITTED_DIFFUSE:
+        wx, wy, wz = sample_cosine(u1, u2, -nx, -ny, -nz)
+    elif kind == L.KIND_HIGHLIGHT:
+        wx, wy, wz = sample_highlight(F[row + L.F_P_T, j], F[row + L.F_P_B, j], nx, ny, nz,
+                                      F[fr + 3, j], F[fr + 4, j], F[fr + 5, j], wox, woy, woz, u1, u2)
+    else:
+        wx, wy, wz = sample_transmit(F[row + L.F_P_T, j], F[row + L.F_ETA, j], nx, ny, nz,
+                                     wox, woy, woz, u1, u2)
+    inv = 1.0 / math.sqrt(wx * wx + wy * wy + wz * wz)
+    wx *= inv
+    wy *= inv
+    wz *= inv
+    vr, vg, vb, pdf = eval_pdf_point(F, slot_row, slot_frame, norm_tab, fresnel_tab, j,
+                                     wox, woy, woz, wx, wy, wz)
+    if pdf <= 0.0:
+        return wx, wy, wz, 0.0, 0.0, 0.0, 0.0, base + k
+    inv_pdf = 1.0 / pdf
+    return wx, wy, wz, vr * inv_pdf, vg * inv_pdf, vb * inv_pdf, pdf, base + k
+
+
+@numba.njit(parallel=True, **_jit)
+def eval_pdf_points(F, slot_row, slot_frame, norm_tab, fresnel_tab,
+                    wox, woy, woz, wix, wiy, wiz, out_r, out_g, out_b, out_pdf, want_pdf):
+    n = wox.size
+    stride = 1 if F.shape[1] > 1 else 0
+    for i in numba.prange(n):
+        vr, vg, vb, pdf = eval_pdf_point(F, slot_row, slot_frame, norm_tab, fresnel_tab, i * stride,
+                                         wox[i], woy[i], woz[i], wix[i], wiy[i], wiz[i])
+        out_r[i] = vr
+        out_g[i] = vg
+        out_b[i] = vb
+        if want_pdf:
+            out_pdf[i] = pdf
+
+
+@numba.njit(parallel=True, **_jit)
+def sample_points(F, slot_row, slot_frame, norm_tab, fresnel_tab, wox, woy, woz, u0, u1, u2,
+                  wix, wiy, wiz, w_r, w_g, w_b, pdf, lobe):
+    n = wox.size
+    stride = 1 if F.shape[1] > 1 else 0
+    for i in numba.prange(n):
+        (wix[i], wiy[i], wiz[i], w_r[i], w_g[i], w_b[i], pdf[i], lobe[i]) = sample_point(
+            F, slot_row, slot_frame, norm_tab, fresnel_tab, i * stride,
+            wox[i], woy[i], woz[i], u0[i], u1[i], u2[i])
+
+
+@numba.njit(parallel=True, **_jit)
+def albedo_points(F, slot_row, slot_frame, norm_tab, fresnel_tab, wox, woy, woz, samples, shifts,
+                  refl, trans):
+    """Directional albedo by importance sampling along a rotated Kronecker (R3) sequence."""
+    n = wox.size
+    stride = 1 if F.shape[1] > 1 else 0
+    a1 = 0.8191725133961645
+    a2 = 0.6710436067037893
+    a3 = 0.5497004779019703
+    for i in numba.prange(n):
+        j = i * stride
+        fo = F[0, j] * wox[i] + F[1, j] * woy[i] + F[2, j] * woz[i]
+        rr = 0.0
+        rg = 0.0
+        rb = 0.0
+        tr = 0.0
+        tg = 0.0
+        tb = 0.0
+        for s in range(samples):
+            u0 = (shifts[i, 0] + a1 * (s + 1)) % 1.0
+            u1 = (shifts[i, 1] + a2 * (s + 1)) % 1.0
+            u2 = (shifts[i, 2] + a3 * (s + 1)) % 1.0
+            wx, wy, wz, xr, xg, xb, pdf, lobe = sample_point(
+                F, slot_row, slot_frame, norm_tab, fresnel_tab, j, wox[i], woy[i], woz[i], u0, u1, u2)
+            fi = F[0, j] * wx + F[1, j] * wy + F[2, j] * wz
+            if (fi >= 0.0) == (fo >= 0.0):
+                rr += xr
+                rg += xg
+                rb += xb
+            else:
+                tr += xr
+                tg += xg
+                tb += xb
+        inv = 1.0 / samples
+        refl[i, 0] = rr * inv
+        refl[i, 1] = rg * inv
+        refl[i, 2] = rb * inv
+        trans[i, 0] = tr * inv
+        trans[i, 1] = tg * inv
+        trans[i, 2] = tb * inv
+
