@@ -23,6 +23,7 @@ bench: $(STAMP)
 
 tables: $(STAMP)
 	$(PY) -m usdsmits.model.tables.precompute
+	find usdsmits -name "*.nbi" -delete -o -name "*.nbc" -delete
 
 clean:
 	rm -rf $(VENV) out build *.egg-info

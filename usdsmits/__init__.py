@@ -13,6 +13,11 @@ from usdsmits.model.params import SmitsParams
 
 __version__ = "0.1.0"
 
+# The USD plugin (codeless API schemas) and the Sdr nodes, once, before any stage is opened.
+from usdsmits.usd.registration import register as _register_usd_plugin  # noqa: E402
+
+_register_usd_plugin()
+
 __all__ = [
     "SmitsError",
     "SmitsParams",

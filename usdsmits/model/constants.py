@@ -126,7 +126,8 @@ def anisotropic_exponents(exponent, anisotropy):
 
     Anisotropy a stretches sin²(c/2) by 1/(1 − 0.9|a|) along the tangent
     (a > 0) or the bitangent (a < 0) and shrinks it by (1 − 0.9|a|) across,
-    so p_t·p_b = p² (the geometric mean indexes the normalization table).
+    so p_t·p_b = p²; each axis's cone is then clamped to [0.05°, 120°] like
+    the isotropic cones, so the product holds away from those limits.
     """
     p = np.asarray(exponent, dtype=np.float64)
     a = np.asarray(anisotropy, dtype=np.float64)
@@ -135,7 +136,10 @@ def anisotropic_exponents(exponent, anisotropy):
     narrow = p / k
     p_t = np.where(a >= 0.0, wide, narrow)
     p_b = np.where(a >= 0.0, narrow, wide)
-    return p_t, p_b
+    # each axis's cone stays inside the documented [0.05°, 120°] range
+    lo = cone_to_exponent(CONE_MAX_DEGREES)
+    hi = cone_to_exponent(CONE_MIN_DEGREES)
+    return np.clip(p_t, lo, hi), np.clip(p_b, lo, hi)
 
 
 def fresnel_hemispherical_average(c_perp, c_par):

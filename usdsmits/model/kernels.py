@@ -21,6 +21,7 @@ import numba
 import numpy as np
 
 from usdsmits.model import layout as L
+from usdsmits.model.tables import highlight_tables
 
 __all__ = [
     "exp_neg",
@@ -38,6 +39,9 @@ DIFFUSE_AVERAGE = 20.0 / 21.0  # ∫(1 − (1 − μ)⁵)·2μ dμ
 
 _jit = dict(cache=True, nogil=True, fastmath=True, error_model="numpy")
 _SLOT_KIND = np.array(L.SLOT_KIND, dtype=np.int32)
+# Table rows per unit of log p. Numba freezes it into the cached kernels:
+# `make tables` clears the kernel cache after regenerating the table.
+_LOG_P_STEP = float(highlight_tables().log_p_step)
 
 
 @numba.njit(**_jit)
@@ -134,7 +138,7 @@ def gaussian_d(p_t, p_b, ht, hb):
 
 
 @numba.njit(**_jit)
-def highlight_eval(p_t, p_b, coord, norm_tab, nx, ny, nz, tx, ty, tz, wox, woy, woz, wix, wiy, wiz):
+def highlight_eval(p_t, p_b, coord_t, coord_b, norm_tab, nx, ny, nz, tx, ty, tz, wox, woy, woz, wix, wiy, wiz):
     """Normalized lobe G·N(μi)·N(μo)·μi and the Schlick blend (1 − h·wo)⁵."""
     mo = nx * wox + ny * woy + nz * woz
     mi = nx * wix + ny * wiy + nz * wiz
@@ -155,8 +159,19 @@ def highlight_eval(p_t, p_b, coord, norm_tab, nx, ny, nz, tx, ty, tz, wox, woy, 
     hwo = hx * wox + hy * woy + hz * woz
     d = gaussian_d(p_t, p_b, ht, hb)
     g = d / (4.0 * (mi + mo - mi * mo))
-    nn = table_lookup(norm_tab, coord, mi) * table_lookup(norm_tab, coord, mo)
+    # Anisotropic lobes: each direction's factor is indexed by the exponent
+    # along its own azimuth (geometric blend of p_t, p_b), so the product
+    # stays reciprocal and a wide axis is normalized as a wide lobe.
+    ci = _azimuth_coord(coord_t, coord_b, wix * tx + wiy * ty + wiz * tz, wix * bx + wiy * by + wiz * bz)
+    co = _azimuth_coord(coord_t, coord_b, wox * tx + woy * ty + woz * tz, wox * bx + woy * by + woz * bz)
+    nn = table_lookup(norm_tab, ci, mi) * table_lookup(norm_tab, co, mo)
     return g * nn * mi, pow5(max(0.0, 1.0 - hwo))
+
+
+@numba.njit(**_jit)
+def _azimuth_coord(coord_t, coord_b, wt, wb):
+    c2 = (wt * wt + 0.5e-12) / (wt * wt + wb * wb + 1e-12)
+    return coord_b + (coord_t - coord_b) * c2
 
 
 @numba.njit(**_jit)
@@ -366,7 +381,7 @@ def eval_pdf_point(F, slot_row, slot_frame, norm_tab, fresnel_tab, j,
             p_t = F[row + L.F_P_T, j]
             p_b = F[row + L.F_P_B, j]
             if same_side:
-                lobe, f5 = highlight_eval(p_t, p_b, coord, norm_tab, nx, ny, nz, tx, ty, tz,
+                lobe, f5 = highlight_eval(p_t, p_b, coord, F[row + L.F_ETA, j], norm_tab, nx, ny, nz, tx, ty, tz,
                                           wox, woy, woz, wix, wiy, wiz)
                 vr += lobe * (F[row, j] + (F[row + 3, j] - F[row, j]) * f5)
                 vg += lobe * (F[row + 1, j] + (F[row + 4, j] - F[row + 1, j]) * f5)

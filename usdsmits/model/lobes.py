@@ -167,7 +167,9 @@ class LobeSet:
             if kind == L.KIND_HIGHLIGHT:
                 block[L.F_P_T] = lobe.p_t
                 block[L.F_P_B] = lobe.p_b
-                block[L.F_TABLE] = _table_coord(tables, np.sqrt(lobe.p_t * lobe.p_b))
+                # reflected highlights: table coordinates of p_t and p_b (η is unused)
+                block[L.F_TABLE] = _table_coord(tables, lobe.p_t)
+                block[L.F_ETA] = _table_coord(tables, lobe.p_b)
             elif kind == L.KIND_TRANSMITTED_HIGHLIGHT:
                 block[L.F_P_T] = lobe.p_t
                 block[L.F_P_B] = lobe.p_t

@@ -33,7 +33,7 @@ import numpy as np
 from usdsmits.model.constants import cone_to_exponent, CONE_MAX_DEGREES, CONE_MIN_DEGREES
 
 N_X = 257  # x = √μ grid
-N_P = 65  # log p grid
+N_P = 257  # log p grid (linear interpolation in log p must stay within 1e-4)
 N_S = 256  # quadrature over the lobe variable s
 N_PHI = 48  # quadrature over the valid azimuth range
 MU_FLOOR = 1e-4

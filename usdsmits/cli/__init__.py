@@ -1,0 +1,1 @@
+"""The ``usdsmits`` command."""

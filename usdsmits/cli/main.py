@@ -1,0 +1,102 @@
+"""``usdsmits``: one verb per job, errors as one line on stderr.
+
+Exit codes follow usdchecker: 0 success, 1 the job found problems, 2 the
+input could not be used (bad arguments, unreadable or invalid input).
+
+Verbs available now:
+  demo    render the example materials to a contact sheet (PNG + EXR)
+  env     print the shell lines that make usdview and other pxr processes load the plugin
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+__all__ = ["main"]
+
+
+def _demo(args):
+    import numpy as np
+
+    from usdsmits.model.presets import PRESETS
+    from usdsmits.preview import contact_sheet, render_sphere, write_images
+
+    os.makedirs(args.output, exist_ok=True)
+    t0 = time.time()
+    names = list(PRESETS)
+    images = []
+    for name in names:
+        images.append(render_sphere(PRESETS[name], size=args.size, spp=args.spp))
+        print(f"rendered {name}", file=sys.stderr)
+    sheet = contact_sheet(images)
+    gap = 8
+    xs = [gap + k * (args.size + gap) + 4 for k in range(len(names))]
+    png = os.path.join(args.output, "materials.png")
+    exr = os.path.join(args.output, "materials.exr")
+    try:
+        write_images(sheet, png, exr, labels=names, label_xs=xs)
+    except RuntimeError:
+        write_images(sheet, png, exr)
+    summary = {"materials": names, "png": png, "exr": exr, "size": args.size, "spp": args.spp,
+               "seconds": round(time.time() - t0, 2)}
+    with open(os.path.join(args.output, "summary.json"), "w") as fh:
+        json.dump(summary, fh, indent=2)
+    print(f"wrote {png} and {exr}")
+    return 0
+
+
+def _env(args):
+    from usdsmits.usd.registration import env_lines
+
+    for line in env_lines():
+        print(line)
+    return 0
+
+
+def build_parser():
+    ap = argparse.ArgumentParser(prog="usdsmits", description="The Smits layered reflection model for USD pipelines.")
+    from usdsmits import __version__
+
+    ap.add_argument("--version", action="version", version=f"usdsmits {__version__}")
+    sub = ap.add_subparsers(dest="verb", metavar="VERB")
+    demo = sub.add_parser("demo", help="render the example materials to a contact sheet",
+                          description="Render the example materials (copper, red plastic, rough rubber, brushed "
+                                      "aluminium, leaf) as spheres under a key light and a sky.")
+    demo.add_argument("-o", "--output", default="out", help="output folder (default: out)")
+    demo.add_argument("--size", type=int, default=256, help="pixels per sphere (default: 256)")
+    demo.add_argument("--spp", type=int, default=64, help="sky samples per pixel (default: 64)")
+    demo.set_defaults(run=_demo)
+    env = sub.add_parser("env", help="print the lines that make usdview load the usdsmits plugin",
+                         description="Print PXR_PLUGINPATH_NAME and PYTHONPATH lines for a shell "
+                                     "(eval \"$(usdsmits env)\" before starting usdview).")
+    env.set_defaults(run=_env)
+    return ap
+
+
+def main(argv=None):
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    if not getattr(args, "verb", None):
+        ap.print_help(sys.stderr)
+        return 2
+    from usdsmits.errors import SmitsError
+
+    try:
+        return args.run(args)
+    except SmitsError as exc:
+        print(f"usdsmits {args.verb}: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"usdsmits {args.verb}: {exc.filename or ''}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"usdsmits {args.verb}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

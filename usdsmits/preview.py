@@ -1,0 +1,113 @@
+"""Analytic preview: spheres of materials under a key light and a sky, to PNG/EXR.
+
+No ray tracing is involved: each pixel of an orthographic view of a unit
+sphere gets its normal and tangent analytically, the key light is evaluated
+with :func:`usdsmits.eval_bsdf` and the sky is integrated with
+:func:`usdsmits.sample_bsdf` (the same kernels the tracer uses). Transmitted
+directions see the sky too, so thin leaves glow when back-lit.
+
+Public: :func:`render_sphere`, :func:`contact_sheet`, :func:`tonemap`, :func:`write_images`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+import usdsmits as us
+from usdsmits.errors import SmitsError
+
+__all__ = ["render_sphere", "contact_sheet", "tonemap", "write_images", "KEY_LIGHT"]
+
+#: Key light: direction toward the light and irradiance (RGB) on a surface facing it.
+KEY_LIGHT = (np.array([-0.45, 0.55, 0.70]), np.array([3.0, 2.85, 2.6]))
+
+
+def sky(w):
+    """Radiance of a simple sky: blue zenith, bright horizon, dark brown ground."""
+    up = w[:, 1]
+    t = np.clip(up, 0.0, 1.0)[:, None]
+    zenith = np.array([0.55, 0.65, 0.85])
+    horizon = np.array([1.0, 0.96, 0.9])
+    ground = np.array([0.2, 0.17, 0.14])
+    skyc = horizon * (1 - t) ** 3 + zenith * (1 - (1 - t) ** 3)
+    return np.where(up[:, None] >= 0.0, skyc, ground)
+
+
+def render_sphere(params: us.SmitsParams, size=256, spp=64, seed=0):
+    """Linear RGB image (size, size, 3) of a sphere of ``params`` seen along −z."""
+    ys, xs = np.mgrid[0:size, 0:size]
+    x = (xs + 0.5) / size * 2 - 1
+    y = 1 - (ys + 0.5) / size * 2
+    r2 = x * x + y * y
+    mask = r2 < 1.0
+    n = np.stack([x[mask], y[mask], np.sqrt(1 - r2[mask])], axis=1)
+    # brushed direction: around the vertical axis
+    t = np.cross(np.array([0.0, 1.0, 0.0]), n)
+    bad = np.linalg.norm(t, axis=1) < 1e-6
+    t[bad] = [1.0, 0.0, 0.0]
+    t /= np.linalg.norm(t, axis=1, keepdims=True)
+    count = n.shape[0]
+    lobes = us.lobes_from_params(params, normal=n, tangent=t)
+    wo = np.broadcast_to(np.array([0.0, 0.0, 1.0]), (count, 3))
+    light_dir, irradiance = KEY_LIGHT
+    light_dir = light_dir / np.linalg.norm(light_dir)
+    color = us.eval_bsdf(lobes, wo, np.broadcast_to(light_dir, (count, 3))).astype(np.float64) * irradiance
+    rng = np.random.default_rng(seed)
+    env = np.zeros((count, 3))
+    for _ in range(spp):
+        s = us.sample_bsdf(lobes, wo, rng.random((count, 3)))
+        env += s.weight * sky(s.wi.astype(np.float64))
+    color += env / spp
+    image = np.zeros((size, size, 3))
+    image[mask] = color
+    background = sky(np.broadcast_to(np.array([0.0, 0.15, -1.0]) / np.linalg.norm([0, 0.15, -1]), (1, 3)))[0] * 0.25
+    image[~mask] = background
+    return image
+
+
+def tonemap(linear, exposure=0.0):
+    """Filmic tone curve (Narkowicz's ACES fit) and the sRGB transfer function."""
+    x = np.maximum(linear * 2.0 ** exposure, 0.0) * 0.6
+    mapped = np.clip((x * (2.51 * x + 0.03)) / (x * (2.43 * x + 0.59) + 0.14), 0.0, 1.0)
+    return np.where(mapped <= 0.0031308, 12.92 * mapped, 1.055 * mapped ** (1 / 2.4) - 0.055)
+
+
+def contact_sheet(images, labels=None, gap=8):
+    """Images side by side on one row with a dark gap (and labels when fonts exist)."""
+    h = max(im.shape[0] for im in images)
+    w = sum(im.shape[1] for im in images) + gap * (len(images) + 1)
+    sheet = np.full((h + 2 * gap + 24, w, 3), 0.02)
+    x = gap
+    for im in images:
+        sheet[gap:gap + im.shape[0], x:x + im.shape[1]] = im
+        x += im.shape[1] + gap
+    return sheet
+
+
+def write_images(linear, png_path, exr_path=None, labels=None, label_xs=None):
+    """Write the linear image as EXR (half) and a tone-mapped PNG, through OpenImageIO."""
+    import OpenImageIO as oiio
+
+    if exr_path:
+        spec = oiio.ImageSpec(linear.shape[1], linear.shape[0], 3, oiio.HALF)
+        buf = oiio.ImageBuf(spec)
+        buf.set_pixels(oiio.ROI(), linear.astype(np.float32))
+        _write(buf, exr_path)
+    ldr = tonemap(linear).astype(np.float32)
+    spec = oiio.ImageSpec(ldr.shape[1], ldr.shape[0], 3, oiio.UINT8)
+    buf = oiio.ImageBuf(spec)
+    buf.set_pixels(oiio.ROI(), ldr)
+    if labels:
+        for text, x in zip(labels, label_xs):
+            # render_text needs a font; without one the sheet is still written, unlabeled
+            oiio.ImageBufAlgo.render_text(buf, int(x), ldr.shape[0] - 10, text, 16, "", [0.85, 0.85, 0.85])
+    _write(buf, png_path)
+
+
+def _write(buf, path):
+    import os
+
+    tmp = f"{path}.tmp{os.getpid()}{os.path.splitext(path)[1]}"
+    if not buf.write(tmp):
+        raise SmitsError(f"{path}: cannot write image: {buf.geterror()}")
+    os.replace(tmp, path)
