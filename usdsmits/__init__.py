@@ -2,11 +2,13 @@
 
 Public API (DESIGN §3): :class:`SmitsParams`, :func:`lobes_from_params`,
 :func:`eval_bsdf`, :func:`pdf_bsdf`, :func:`sample_bsdf`, :func:`albedo`,
-:class:`LobeSet`, :class:`BsdfSample`, :class:`SmitsError`.
+:class:`LobeSet`, :class:`BsdfSample`, :class:`SmitsError`; layering (DESIGN §4):
+:class:`Layer`, :class:`Stack` (``stack.collapse()``).
 """
 
 from usdsmits.errors import SmitsError
 from usdsmits.model.bsdf import BsdfSample, albedo, eval_bsdf, eval_pdf_bsdf, pdf_bsdf, sample_bsdf
+from usdsmits.model.layering import Layer, Stack
 from usdsmits.model.layout import LOBE_NAMES
 from usdsmits.model.lobes import LobeSet, lobes_from_params
 from usdsmits.model.params import SmitsParams
@@ -24,6 +26,8 @@ __all__ = [
     "LobeSet",
     "BsdfSample",
     "LOBE_NAMES",
+    "Layer",
+    "Stack",
     "lobes_from_params",
     "eval_bsdf",
     "pdf_bsdf",

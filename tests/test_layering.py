@@ -1,0 +1,176 @@
+"""Layering: presence and coat stacks collapsed to a fixed lobe budget (DESIGN §4)."""
+
+import math
+
+import numpy as np
+import pytest
+
+import usdsmits as us
+from usdsmits import Layer, Stack
+from usdsmits.model import layout as L
+from usdsmits.model.layering import CAPACITY, lobe_energy, merge_lobes
+
+from lobe_quadrature import total_albedo
+
+COPPER = us.SmitsParams(color=(0.955, 0.637, 0.538), roughness=0.1, metallic=1.0)
+DUST = us.SmitsParams(color=(0.6, 0.55, 0.5), roughness=1.0)
+LACQUER = us.SmitsParams(color=(1, 1, 1), roughness=0.0, transmission=1.0)
+PAINT = us.SmitsParams(color=(0.7, 0.1, 0.1), roughness=0.6)
+
+
+def _directions(seed, n, lower=False):
+    rng = np.random.default_rng(seed)
+    v = rng.normal(size=(n, 3))
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    v[:, 2] = np.abs(v[:, 2])
+    if lower:
+        v[::2, 2] *= -1
+    return v
+
+
+def _same_bsdf(a, b, rtol=1e-6):
+    wo = _directions(1, 4000, lower=True)
+    wi = _directions(2, 4000, lower=True)
+    fa, pa = us.eval_pdf_bsdf(a, wo, wi)
+    fb, pb = us.eval_pdf_bsdf(b, wo, wi)
+    np.testing.assert_allclose(fa, fb, rtol=rtol, atol=1e-9)
+    np.testing.assert_allclose(pa, pb, rtol=rtol, atol=1e-9)
+
+
+@pytest.mark.parametrize("mode", ["over", "coat"])
+def test_presence_zero_gives_the_layer_below_exactly(mode):
+    stack = Stack([Layer(PAINT), Layer(COPPER, presence=0.0, mode=mode)])
+    _same_bsdf(stack.collapse(dtype=np.float64), us.lobes_from_params(PAINT, dtype=np.float64))
+
+
+def test_presence_one_over_gives_the_top_layer_exactly():
+    stack = Stack([Layer(PAINT), Layer(COPPER, presence=1.0)])
+    _same_bsdf(stack.collapse(dtype=np.float64), us.lobes_from_params(COPPER, dtype=np.float64))
+
+
+def test_dust_over_copper_keeps_copper_reflection_and_dust_diffuse():
+    lobes = Stack([Layer(COPPER), Layer(DUST, presence=0.5)]).collapse(dtype=np.float64)
+    copper = us.lobes_from_params(COPPER, dtype=np.float64)
+    dust = us.lobes_from_params(DUST, dtype=np.float64)
+    diffuse = lobes.lobes[L.DIFFUSE]
+    expected = 0.5 * dust.lobes[L.DIFFUSE].cpar + 0.5 * copper.lobes[L.DIFFUSE].cpar
+    np.testing.assert_allclose(diffuse.cpar, expected, rtol=1e-12)
+    refl = lobes.lobes[L.REFLECTION[0]]
+    np.testing.assert_allclose(refl.p_t, copper.lobes[L.REFLECTION[0]].p_t, rtol=1e-12)  # keeps its cone
+    np.testing.assert_allclose(refl.cperp, 0.5 * copper.lobes[L.REFLECTION[0]].cperp, rtol=1e-12)
+    assert not any(k in lobes.lobes for k in L.SPECULAR)  # no broad specular that neither layer has
+
+
+def test_lacquer_coat_over_bumped_copper():
+    bump = np.array([0.3, 0.0, 1.0]) / np.linalg.norm([0.3, 0.0, 1.0])
+    stack = Stack([Layer(COPPER, normal=bump), Layer(LACQUER, mode="coat", normal=(0, 0, 1))])
+    lobes = stack.collapse(dtype=np.float64)
+    copper = us.lobes_from_params(COPPER, normal=bump, dtype=np.float64).lobes[L.REFLECTION[0]]
+    sharp, tinted = (lobes.lobes[k] for k in L.REFLECTION)
+    # the lacquer's own reflection: white, sharp, the lacquer's normal
+    np.testing.assert_allclose(sharp.cperp[0], [0.05] * 3, rtol=1e-9)
+    np.testing.assert_allclose(sharp.normal[0], [0, 0, 1], atol=1e-12)
+    assert us.model.constants.exponent_to_cone(sharp.p_t[0]) == pytest.approx(0.5, rel=1e-6)
+    # the copper's: tinted, at least as wide as before, the copper's normal
+    ratio = tinted.cperp[0] / tinted.cperp[0].max()
+    np.testing.assert_allclose(ratio, np.array([0.955, 0.637, 0.538]) / 0.955, rtol=1e-9)
+    assert tinted.p_t[0] <= copper.p_t[0] and tinted.p_b[0] <= copper.p_b[0]
+    np.testing.assert_allclose(tinted.normal[0], bump, atol=1e-12)
+    # a rough white coat partly covering adds diffuse colored by the layers beneath
+    matte = us.SmitsParams(color=(1, 1, 1), roughness=0.9, transmission=0.6)
+    sprayed = Stack(list(stack.layers) + [Layer(matte, mode="coat", presence=0.5)]).collapse(dtype=np.float64)
+    d = sprayed.lobes[L.DIFFUSE]
+    base_d = lobes.lobes.get(L.DIFFUSE)
+    added = d.cperp * (20 / 21) ** 2 + d.cpar - (0 if base_d is None else 0.5 * (base_d.cperp * (20 / 21) ** 2 + base_d.cpar))
+    assert added[0].max() > 0.05
+    matte_alone = Stack([Layer(us.SmitsParams(color=(0.0, 0.0, 0.0), roughness=0.9)),
+                         Layer(matte, mode="coat", presence=0.5)]).collapse(dtype=np.float64)
+    m = matte_alone.lobes[L.DIFFUSE]
+    tinted_share = added[0] - (m.cperp * (20 / 21) ** 2 + m.cpar)[0]
+    assert tinted_share[0] > tinted_share[2] * 1.3  # copper-colored light from beneath
+
+
+def _random_stack(rng, n_layers):
+    layers = []
+    for i in range(n_layers):
+        params = us.SmitsParams(color=rng.uniform(0, 1, 3), roughness=rng.uniform(), metallic=rng.choice([0, rng.uniform(), 1]),
+                                transmission=rng.choice([0, rng.uniform(), 1]), thin=bool(rng.integers(2)),
+                                anisotropy=0.0)
+        layers.append(Layer(params, presence=1.0 if i == 0 else rng.uniform(), mode=rng.choice(["over", "coat"])))
+    return Stack(layers)
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_furnace_random_stacks_of_up_to_eight_layers(seed):
+    rng = np.random.default_rng(seed)
+    stack = _random_stack(rng, 1 + seed % 8)
+    lobes = stack.collapse(dtype=np.float64)
+    _assert_capacity(lobes)
+    for deg in (0.0, 40.0, 75.0, 87.0):
+        th = math.radians(deg)
+        wo = np.array([math.sin(th), 0.0, math.cos(th)])
+        refl, trans = total_albedo(lobes, wo, n_a=120, n_b=120)
+        assert np.all(refl + trans <= 1.0 + 1e-3), (deg, refl + trans)
+        refl, trans = total_albedo(lobes, -wo, n_a=120, n_b=120)
+        assert np.all(refl + trans <= 1.0 + 1e-3), ("back", deg, refl + trans)
+
+
+def test_merge_keeps_total_energy():
+    a = us.lobes_from_params(COPPER, dtype=np.float64).lobes[L.REFLECTION[0]]
+    b = us.lobes_from_params(PAINT.replace(roughness=0.2), dtype=np.float64).lobes[L.REFLECTION[0]]
+    for cat in ("R",):
+        merged = merge_lobes(a, b, cat, 1)
+        assert lobe_energy(merged, cat)[0] == pytest.approx(lobe_energy(a, cat)[0] + lobe_energy(b, cat)[0], rel=1e-6)
+        ca, cb, cm = (us.model.constants.exponent_to_cone(x.p_t[0]) for x in (a, b, merged))
+        assert min(ca, cb) <= cm <= max(ca, cb)
+
+
+def _assert_capacity(lobes):
+    from usdsmits.model.layering import _SLOTS
+    for face in (0, L.SLOTS_PER_FACE):
+        for cat, slots in _SLOTS.items():
+            used = [k for k in lobes.lobes if k - face in slots]
+            assert len(used) <= CAPACITY[cat]
+
+
+def test_capacity_is_fixed_whatever_the_number_of_layers():
+    rng = np.random.default_rng(5)
+    counts = []
+    for n in (1, 2, 4, 8, 16):
+        lobes = _random_stack(rng, n).collapse()
+        _assert_capacity(lobes)
+        counts.append(len(lobes.lobes))
+    assert max(counts) <= 2 * sum(CAPACITY.values())
+
+
+def test_per_point_presence_mask():
+    mask = np.array([0.0, 0.25, 1.0])
+    stack = Stack([Layer(PAINT), Layer(COPPER, presence=mask)])
+    lobes = stack.collapse(dtype=np.float64)
+    assert lobes.n_points == 3
+    wo = np.tile([0.0, 0.5, 0.866], (3, 1))
+    wi = np.tile([0.0, -0.5, 0.866], (3, 1))
+    f = us.eval_bsdf(lobes, wo, wi)
+    paint = us.eval_bsdf(us.lobes_from_params(PAINT, dtype=np.float64), wo[:1], wi[:1])
+    copper = us.eval_bsdf(us.lobes_from_params(COPPER, dtype=np.float64), wo[:1], wi[:1])
+    np.testing.assert_allclose(f[0], paint[0], rtol=1e-9)
+    np.testing.assert_allclose(f[2], copper[0], rtol=1e-9)
+
+
+def test_stack_carries_emission_and_opacity():
+    lobes = Stack([Layer(PAINT)], emissive_color=(1.0, 0.5, 0.0), opacity=0.5).collapse()
+    np.testing.assert_allclose(lobes.emission[0], [1.0, 0.5, 0.0])
+    np.testing.assert_allclose(lobes.opacity, [0.5])
+
+
+def test_bad_layers_raise():
+    with pytest.raises(us.SmitsError, match="mode"):
+        Layer(PAINT, mode="multiply")
+    with pytest.raises(us.SmitsError, match="presence"):
+        Layer(PAINT, presence=1.5)
+    with pytest.raises(us.SmitsError, match="presence"):
+        Layer(PAINT, presence=float("nan"))
+    with pytest.raises(us.SmitsError, match="layers"):
+        Stack([])
+    with pytest.warns(UserWarning, match="bottom layer"):
+        Stack([Layer(PAINT, presence=0.5)])

@@ -1,0 +1,386 @@
+"""Layering: presence (``over``) and coat (``coat``) stacks collapsed to a fixed lobe budget (DESIGN §4).
+
+A :class:`Stack` lists :class:`Layer` objects bottom to top. ``Stack.collapse``
+returns one :class:`~usdsmits.model.lobes.LobeSet` with at most 1 diffuse,
+2 specular and 2 reflection lobes per side (reflected, transmitted) and face,
+whatever the number of layers, so lighting cost does not grow with layers.
+
+Public: :class:`Layer`, :class:`Stack`, :data:`CAPACITY`, :func:`merge_lobes`.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import numpy as np
+
+from usdsmits.errors import SmitsError
+from usdsmits.model.params import SmitsParams
+
+__all__ = ["Layer", "Stack", "MODES"]
+
+MODES = ("over", "coat")
+
+
+@dataclass
+class Layer:
+    """One layer of a stack.
+
+    Parameters
+    ----------
+    params : SmitsParams
+    presence : scalar or (N,)
+        Coverage α ∈ [0, 1] (a mask). Meaningless on the bottom layer (a warning).
+    mode : "over" or "coat"
+        ``over`` blends this layer with what is below by presence (rust, dirt,
+        decals); ``coat`` lets light through this layer to the layers below
+        and back (lacquer, varnish, water).
+    normal, tangent, diffuse_normal : (3,) or (N, 3), optional
+        World-space vectors of this layer; default: the stack's.
+    """
+
+    params: SmitsParams
+    presence: Any = 1.0
+    mode: str = "over"
+    normal: Any = None
+    tangent: Any = None
+    diffuse_normal: Any = None
+
+    def __post_init__(self):
+        if not isinstance(self.params, SmitsParams):
+            raise SmitsError(f"params: expected SmitsParams, got {type(self.params).__name__}")
+        if self.mode not in MODES:
+            raise SmitsError(f"mode: expected one of {', '.join(MODES)}, got {self.mode!r}")
+        a = np.asarray(self.presence, dtype=np.float64)
+        if a.ndim > 1:
+            raise SmitsError(f"presence: expected a scalar or an (N,) array, got shape {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise SmitsError("presence: NaN or infinite values are not allowed")
+        if np.any(a < 0.0) or np.any(a > 1.0):
+            raise SmitsError(f"presence: values must lie in [0, 1] (got {a.min():g}..{a.max():g})")
+        self.presence = a
+
+
+@dataclass
+class Stack:
+    """Layers bottom to top plus the surface-only inputs (DESIGN §3).
+
+    ``emissive_color`` (rgb, (3,) or (N, 3)) and ``opacity`` (coverage, a
+    cutout) ride along on the collapsed lobe set for the tracer; they are not
+    part of :func:`usdsmits.eval_bsdf`.
+    """
+
+    layers: Sequence[Layer]
+    emissive_color: Any = (0.0, 0.0, 0.0)
+    opacity: Any = 1.0
+    opacity_threshold: float = 0.0
+    displacement: Any = 0.0
+
+    def __post_init__(self):
+        self.layers = [l if isinstance(l, Layer) else Layer(l) for l in self.layers]
+        if not self.layers:
+            raise SmitsError("layers: a stack needs at least one layer")
+        e = np.asarray(self.emissive_color, dtype=np.float64)
+        if e.shape[-1:] != (3,) or not np.all(np.isfinite(e)) or np.any(e < 0):
+            raise SmitsError("emissive_color: expected finite, non-negative RGB (3,) or (N, 3)")
+        o = np.asarray(self.opacity, dtype=np.float64)
+        if not np.all(np.isfinite(o)) or np.any(o < 0) or np.any(o > 1):
+            raise SmitsError("opacity: values must lie in [0, 1]")
+        if not np.isfinite(self.opacity_threshold) or not 0.0 <= float(self.opacity_threshold) <= 1.0:
+            raise SmitsError("opacity_threshold: must lie in [0, 1]")
+        self.emissive_color = e
+        self.opacity = o
+        if np.any(self.layers[0].presence != 1.0):
+            warnings.warn("presence on the bottom layer means nothing (use the surface opacity for a cutout)",
+                          stacklevel=2)
+
+
+# --- the collapse -------------------------------------------------------------------
+
+from usdsmits.model import constants as K  # noqa: E402
+from usdsmits.model import layout as LY  # noqa: E402
+from usdsmits.model.lobes import Lobe, LobeSet, as_unit_vectors, layer_lobes, _n_points  # noqa: E402
+
+#: Lobe categories per face: reflected diffuse/specular/reflection, transmitted ditto.
+CATEGORIES = ("D", "S", "R", "TD", "TS", "TR")
+#: Capacity of each category (slots of :mod:`usdsmits.model.layout`).
+CAPACITY = {"D": 1, "S": 2, "R": 2, "TD": 1, "TS": 2, "TR": 2}
+_SLOTS = {"D": (LY.DIFFUSE,), "S": LY.SPECULAR, "R": LY.REFLECTION, "TD": (LY.TRANSMITTED_DIFFUSE,),
+          "TS": LY.TRANSMITTED_SPECULAR, "TR": LY.REFRACTION}
+_CATEGORY_OF_SLOT = {slot: cat for cat, slots in _SLOTS.items() for slot in slots}
+#: Sharpness class: diffuse 0, specular 1, sharp (reflection/refraction) 2. An
+#: interaction's result has the smallest class of its operands (DESIGN §4 table).
+_CLASS = {"D": 0, "S": 1, "R": 2, "TD": 0, "TS": 1, "TR": 2}
+_REFLECTED = ("D", "S", "R")
+_TRANSMITTED = ("TD", "TS", "TR")
+_LN10 = float(np.log(1.0 / K.CONE_PEAK_FRACTION))
+_DIFFUSE_AVG2 = (20.0 / 21.0) ** 2
+
+
+def _average_color(lobe: Lobe, cat: str) -> np.ndarray:
+    """Cosine-weighted hemispherical average color of a lobe (P, 3)."""
+    if cat == "D":
+        return lobe.cperp * _DIFFUSE_AVG2 + lobe.cpar
+    if cat == "TD":
+        return lobe.cperp
+    return lobe.cperp + (lobe.cpar - lobe.cperp) / 21.0
+
+
+def lobe_energy(lobe: Lobe, cat: str) -> np.ndarray:
+    """View-independent energy (luminance of the average color), (P,)."""
+    return K.luminance(_average_color(lobe, cat))
+
+
+def _sin2(lobe: Lobe, cat: str):
+    """sin²(c/2) along tangent and bitangent of a highlight lobe."""
+    p_b = lobe.p_b if cat in ("S", "R") else lobe.p_t
+    return np.minimum(_LN10 / lobe.p_t, 1.0), np.minimum(_LN10 / p_b, 1.0)
+
+
+def _cone_degrees(p):
+    return K.exponent_to_cone(p)
+
+
+def _sharpness_key(lobe: Lobe, cat: str) -> float:
+    if cat in ("D", "TD"):
+        return 0.0
+    p_b = lobe.p_b if cat in ("S", "R") else lobe.p_t
+    return float(np.mean(_cone_degrees(np.sqrt(lobe.p_t * p_b))))
+
+
+def _unit(v):
+    length = np.linalg.norm(v, axis=-1, keepdims=True)
+    return v / np.where(length > 1e-12, length, 1.0)
+
+
+def _combine(a: Lobe, b: Lobe, cat: str, wa, wb, P) -> Lobe:
+    """wa·a + wb·b: colors linear; cones, normals, tangents, η weighted by energy."""
+    wa = np.broadcast_to(np.asarray(wa, dtype=np.float64), (P,))
+    wb = np.broadcast_to(np.asarray(wb, dtype=np.float64), (P,))
+    cperp = wa[:, None] * a.cperp + wb[:, None] * b.cperp
+    cpar = wa[:, None] * a.cpar + wb[:, None] * b.cpar
+    ea = wa * lobe_energy(a, cat)
+    eb = wb * lobe_energy(b, cat)
+    tot = ea + eb
+    k = np.where(tot > 0.0, ea / np.where(tot > 0.0, tot, 1.0), np.where(wa + wb > 0, wa / np.maximum(wa + wb, 1e-300), 0.5))
+    kk = k[:, None]
+    normal = _unit(kk * a.normal + (1.0 - kk) * b.normal)
+    tangent = kk * a.tangent + (1.0 - kk) * b.tangent
+    tangent = _unit(tangent - np.sum(tangent * normal, axis=1, keepdims=True) * normal)
+    out = Lobe(cperp=cperp, cpar=cpar, normal=normal, tangent=tangent)
+    if cat in ("S", "R", "TS", "TR"):
+        # cone angles (not exponents) blend: closer to a perceptual blend (notes: "Blend Visual Phenomena")
+        out.p_t = K.cone_to_exponent(k * _cone_degrees(a.p_t) + (1 - k) * _cone_degrees(b.p_t))
+        if cat in ("S", "R"):
+            out.p_b = K.cone_to_exponent(k * _cone_degrees(a.p_b) + (1 - k) * _cone_degrees(b.p_b))
+        else:
+            out.eta = k * a.eta + (1 - k) * b.eta
+            out.fresnel_p = K.cone_to_exponent(k * _cone_degrees(a.fresnel_p) + (1 - k) * _cone_degrees(b.fresnel_p))
+    return out
+
+
+def merge_lobes(a: Lobe, b: Lobe, cat: str, P: int) -> Lobe:
+    """Merge two lobes of one category: colors add (total energy kept exactly),
+    cones, normals, tangents and η blend weighted by energy."""
+    return _combine(a, b, cat, 1.0, 1.0, P)
+
+
+def _scaled(lobe: Lobe, w, P) -> Lobe:
+    w = np.broadcast_to(np.asarray(w, dtype=np.float64), (P,))
+    return Lobe(cperp=lobe.cperp * w[:, None], cpar=lobe.cpar * w[:, None], normal=lobe.normal,
+                tangent=lobe.tangent, p_t=lobe.p_t, p_b=lobe.p_b, eta=lobe.eta, fresnel_p=lobe.fresnel_p)
+
+
+def _expand(lobe: Lobe, P: int) -> Lobe:
+    def b(x, shape):
+        return None if x is None else np.ascontiguousarray(np.broadcast_to(x, shape), dtype=np.float64)
+    return Lobe(cperp=b(lobe.cperp, (P, 3)), cpar=b(lobe.cpar, (P, 3)), normal=b(lobe.normal, (P, 3)),
+                tangent=b(lobe.tangent, (P, 3)), p_t=b(lobe.p_t, (P,)), p_b=b(lobe.p_b, (P,)),
+                eta=b(lobe.eta, (P,)), fresnel_p=b(lobe.fresnel_p, (P,)))
+
+
+def _face_from_slots(slots: dict, P: int) -> dict:
+    face = {cat: [] for cat in CATEGORIES}
+    for slot, lobe in sorted(slots.items()):
+        face[_CATEGORY_OF_SLOT[slot]].append(_expand(lobe, P))
+    return face
+
+
+def _to_capacity(face: dict, P: int) -> dict:
+    """Sort each category sharpest first and merge the two closest cones until it fits."""
+    out = {}
+    for cat in CATEGORIES:
+        lobes = sorted(face[cat], key=lambda l: _sharpness_key(l, cat))
+        while len(lobes) > CAPACITY[cat]:
+            keys = [_sharpness_key(l, cat) for l in lobes]
+            i = int(np.argmin(np.diff(keys)))
+            lobes[i:i + 2] = [merge_lobes(lobes[i], lobes[i + 1], cat, P)]
+            lobes.sort(key=lambda l: _sharpness_key(l, cat))
+        out[cat] = lobes
+    return out
+
+
+def _over(top: dict, below: dict, alpha, P) -> dict:
+    """α·top + (1 − α)·below, slot by slot within a category."""
+    out = {}
+    for cat in CATEGORIES:
+        a_list, b_list = top[cat], below[cat]
+        merged = []
+        for i in range(max(len(a_list), len(b_list))):
+            a = a_list[i] if i < len(a_list) else None
+            b = b_list[i] if i < len(b_list) else None
+            if a is not None and b is not None:
+                merged.append(_combine(a, b, cat, alpha, 1.0 - alpha, P))
+            elif a is not None:
+                merged.append(_scaled(a, alpha, P))
+            else:
+                merged.append(_scaled(b, 1.0 - alpha, P))
+        out[cat] = merged
+    return out
+
+
+def _interact(lobes_cats, P):
+    """One path through the interaction table: [(lobe, cat), ...] in the order light meets them."""
+    cls = min(_CLASS[c] for _, c in lobes_cats)
+    transmitted_result = all(c in _TRANSMITTED for _, c in lobes_cats)
+    names = _TRANSMITTED if transmitted_result else _REFLECTED
+    cat = names[cls]
+    base, base_cat = lobes_cats[-1] if transmitted_result else next(
+        (l, c) for l, c in lobes_cats if c in _REFLECTED)
+    if cls == 0:
+        scale = np.ones((P, 3))
+        others = [(lobe, c) for lobe, c in lobes_cats if lobe is not base]
+        for lobe, c in others:
+            scale = scale * _average_color(lobe, c)
+        energy = scale * _average_color(base, base_cat)
+        if cat == "TD":
+            cperp = cpar = energy
+        elif others and all(c in ("TS", "TR") for _, c in others):
+            # through a smooth interface both ways: the coat's Fresnel shapes the
+            # diffuse (it fades at grazing, where the coat reflects everything)
+            cperp = energy / _DIFFUSE_AVG2
+            cpar = np.zeros((P, 3))
+        elif base_cat == "D":
+            cperp = base.cperp * scale
+            cpar = base.cpar * scale
+        else:
+            cperp = np.zeros((P, 3))
+            cpar = energy
+        return cat, Lobe(cperp=cperp, cpar=cpar, normal=base.normal, tangent=base.tangent)
+    cperp = np.ones((P, 3))
+    cpar = np.ones((P, 3))
+    s_t = np.zeros(P)
+    s_b = np.zeros(P)
+    for lobe, c in lobes_cats:
+        cperp = cperp * lobe.cperp
+        cpar = cpar * lobe.cpar
+        a, b = _sin2(lobe, c)
+        s_t = s_t + a
+        s_b = s_b + b
+    # cones only widen: sin²(c/2) adds at each pass, capped at sin²(60°)
+    s_t = np.minimum(s_t, K.MAX_COAT_SIN2_HALF)
+    s_b = np.minimum(s_b, K.MAX_COAT_SIN2_HALF)
+    lobe = Lobe(cperp=cperp, cpar=cpar, normal=base.normal, tangent=base.tangent, p_t=_LN10 / s_t)
+    if cat in ("S", "R"):
+        lobe.p_b = _LN10 / s_b
+    else:
+        top = lobes_cats[0][0]
+        lobe.p_t = _LN10 / np.sqrt(s_t * s_b)
+        lobe.eta = base.eta
+        lobe.fresnel_p = top.fresnel_p
+    return cat, lobe
+
+
+def _alive(lobe: Lobe) -> bool:
+    return bool(np.any(lobe.cperp > 0.0) or np.any(lobe.cpar > 0.0))
+
+
+def _coat(top: dict, t_up: dict, bottom: dict, bottom_t: dict, P) -> dict:
+    """top.reflected + T↑ ⊗ bottom.reflected ⊗ T↓, and top.T ⊗ bottom.T (DESIGN §4)."""
+    out = {cat: list(top[cat]) for cat in _REFLECTED}
+    out.update({cat: [] for cat in _TRANSMITTED})
+    downs = [(l, c) for c in _TRANSMITTED for l in top[c] if _alive(l)]
+    ups = [(l, c) for c in _TRANSMITTED for l in t_up[c] if _alive(l)]
+    for d in downs:
+        for c in _REFLECTED:
+            for b in bottom[c]:
+                if not _alive(b):
+                    continue
+                for u in ups:
+                    cat, lobe = _interact([d, (b, c), u], P)
+                    out[cat].append(lobe)
+        for c in _TRANSMITTED:
+            for b in bottom_t[c]:
+                if _alive(b):
+                    cat, lobe = _interact([d, (b, c)], P)
+                    out[cat].append(lobe)
+    return out
+
+
+def _collapse_faces(stack: Stack, normal, tangent, P):
+    front = back = None
+    for index, layer in enumerate(stack.layers):
+        n = normal if layer.normal is None else as_unit_vectors(layer.normal, f"layers[{index}].normal", None)
+        t = tangent if layer.tangent is None else as_unit_vectors(layer.tangent, f"layers[{index}].tangent", None)
+        dn = n if layer.diffuse_normal is None else as_unit_vectors(
+            layer.diffuse_normal, f"layers[{index}].diffuse_normal", None)
+        f_slots, b_slots = layer_lobes(layer.params, n, dn, t, P)
+        lf = _face_from_slots(f_slots, P)
+        lb = _face_from_slots(b_slots, P)
+        if front is None:
+            front, back = lf, lb
+            continue
+        alpha = np.broadcast_to(layer.presence, (P,))
+        if layer.mode == "over":
+            new_front, new_back = lf, lb
+        else:
+            new_front = _to_capacity(_coat(lf, lb, front, front, P), P)
+            # seen from below: the stack beneath lies on top of this layer's back face
+            new_back = _to_capacity(_coat(back, front, lb, lb, P), P)
+        front = _to_capacity(_over(new_front, front, alpha, P), P)
+        back = _to_capacity(_over(new_back, back, alpha, P), P)
+    return front, back
+
+
+def _collapse(self: Stack, normal=None, tangent=None, face_normal=None, dtype=np.float32) -> LobeSet:
+    """Collapse the stack to one lobe set of fixed capacity (DESIGN §4).
+
+    Parameters
+    ----------
+    normal, tangent : (3,) or (N, 3), optional
+        Stack normal (default +z) and tangent (default +x); layers without
+        their own normals use these. Each lobe keeps the normal of the layer it
+        came from.
+    face_normal : optional
+        Decides the face (default ``normal``).
+
+    Returns
+    -------
+    LobeSet
+        At most 1 diffuse, 2 specular and 2 reflection lobes per side and
+        face (:data:`CAPACITY`), carrying the stack's emission and opacity.
+    """
+    n = as_unit_vectors(normal, "normal", (0.0, 0.0, 1.0))
+    t = as_unit_vectors(tangent, "tangent", (1.0, 0.0, 0.0))
+    fn = n if face_normal is None else as_unit_vectors(face_normal, "face_normal", None)
+    sizes = [n.shape[0], t.shape[0], fn.shape[0], self.emissive_color.reshape(-1, 3).shape[0],
+             self.opacity.reshape(-1).shape[0]]
+    for layer in self.layers:
+        sizes += [layer.params.n_points, layer.presence.reshape(-1).shape[0]]
+        for v in (layer.normal, layer.tangent, layer.diffuse_normal):
+            if v is not None:
+                sizes.append(np.atleast_2d(np.asarray(v)).shape[0])
+    P = _n_points(*sizes)
+    front, back = _collapse_faces(self, n, t, P)
+    lobes = {}
+    for offset, face in ((0, front), (LY.SLOTS_PER_FACE, back)):
+        for cat in CATEGORIES:
+            for slot, lobe in zip(_SLOTS[cat], face[cat]):
+                if _alive(lobe):
+                    lobes[offset + slot] = lobe
+    return LobeSet(lobes, fn, dtype=dtype, emission=self.emissive_color, opacity=self.opacity)
+
+
+Stack.collapse = _collapse
