@@ -174,3 +174,33 @@ def test_bad_layers_raise():
         Stack([])
     with pytest.warns(UserWarning, match="bottom layer"):
         Stack([Layer(PAINT, presence=0.5)])
+
+
+# --- against the random-walk reference ---------------------------------------------
+
+from usdsmits.model.reference import compare  # noqa: E402
+from usdsmits.model.stacks import ACCURACY_STACKS  # noqa: E402
+
+# Documented in docs/layering-accuracy.md: energy within 15% at these views; peaks
+# within 1.5° and binned L1 below 0.4 except where a bumped lobe sits under a
+# refracting coat (the collapse keeps the lobe's own normal, DESIGN §4); peaks are
+# only defined for stacks with a sharp reflection lobe.
+ENERGY_TOLERANCE = 0.15
+PEAK_TOLERANCE_DEG = 1.5
+L1_TOLERANCE = 0.4
+BUMPED_UNDER_COAT = {"matte spray (0.5) over lacquered bumped copper", "amber lacquer (0.7) over bumped steel"}
+
+
+@pytest.mark.parametrize("name", sorted(ACCURACY_STACKS))
+def test_collapse_agrees_with_random_walk_reference(name):
+    stack = ACCURACY_STACKS[name]
+    for deg in (0.0, 45.0):
+        th = math.radians(deg)
+        wo = np.array([math.sin(th), 0.0, math.cos(th)])
+        r = compare(stack, wo, paths=150_000, seed=3, bins=(16, 32))
+        assert abs(r["energy_error"]) <= ENERGY_TOLERANCE, (deg, r["energy_error"])
+        sharp = any(k in stack.collapse().lobes for k in L.REFLECTION)  # broad-only stacks have no defined peak
+        if name not in BUMPED_UNDER_COAT:
+            if sharp:
+                assert r["peak_error_deg"] <= PEAK_TOLERANCE_DEG, (deg, r["peak_error_deg"])
+            assert r["l1"] <= L1_TOLERANCE, (deg, r["l1"])

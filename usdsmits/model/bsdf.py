@@ -74,8 +74,8 @@ def eval_pdf_bsdf(lobes: LobeSet, wo, wi, want_pdf=True):
     wox, woy, woz = _directions(wo, "wo", dt, n)
     wix, wiy, wiz = _directions(wi, "wi", dt, n)
     out = np.empty((4, n), dtype=dt)
-    kernels.eval_pdf_points(*_expanded(lobes, n), wox, woy, woz, wix, wiy, wiz,
-                            out[0], out[1], out[2], out[3], want_pdf)
+    kernels.eval_pdf_chunked(*_expanded(lobes, n), wox, woy, woz, wix, wiy, wiz,
+                             out[0], out[1], out[2], out[3], want_pdf)
     return np.ascontiguousarray(out[:3].T), out[3]
 
 

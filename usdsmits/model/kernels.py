@@ -38,13 +38,16 @@ LN2 = 0.6931471805599453
 DIFFUSE_AVERAGE = 20.0 / 21.0  # ∫(1 − (1 − μ)⁵)·2μ dμ
 
 _jit = dict(cache=True, nogil=True, fastmath=True, error_model="numpy")
+# small helpers used inside vectorized loops are inlined at the numba IR level:
+# an out-of-line call in a loop body stops LLVM from vectorizing it
+_inline = dict(_jit, inline="always")
 _SLOT_KIND = np.array(L.SLOT_KIND, dtype=np.int32)
 # Table rows per unit of log p. Numba freezes it into the cached kernels:
 # `make tables` clears the kernel cache after regenerating the table.
 _LOG_P_STEP = float(highlight_tables().log_p_step)
 
 
-@numba.njit(**_jit)
+@numba.njit(**_inline)
 def exp_neg(x):
     """exp(x) for x ≤ 0 (clamped at −87), relative error below 1e-8."""
     x = min(max(x, -87.0), 0.0)
@@ -65,13 +68,13 @@ def exp_neg(x):
     return p * s
 
 
-@numba.njit(**_jit)
+@numba.njit(**_inline)
 def pow5(x):
     x2 = x * x
     return x2 * x2 * x
 
 
-@numba.njit(**_jit)
+@numba.njit(**_inline)
 def table_lookup(tab, coord, mu):
     """Bilinear lookup of a (log p, √μ) table; ``coord`` is the fractional p row."""
     n_p, n_x = tab.shape
@@ -339,8 +342,62 @@ def _lobe_weight(kind, F, row, j, mo, coord_fresnel, fresnel_tab):
 
 
 @numba.njit(**_jit)
+def slot_value_pdf(kind, F, row, fr, j, sgn, same_side, norm_tab, fresnel_tab,
+                   wox, woy, woz, wix, wiy, wiz, want_pdf):
+    """One slot: value (rgb), selection weight and the slot's own sampling pdf."""
+    nx = sgn * F[fr, j]
+    ny = sgn * F[fr + 1, j]
+    nz = sgn * F[fr + 2, j]
+    mo = nx * wox + ny * woy + nz * woz
+    mi = nx * wix + ny * wiy + nz * wiz
+    coord = F[row + L.F_TABLE, j]
+    sr, sg, sb = _lobe_weight(kind, F, row, j, mo, coord, fresnel_tab)
+    sel = max((sr + sg + sb) * (1.0 / 3.0), 0.0)
+    vr = 0.0
+    vg = 0.0
+    vb = 0.0
+    lpdf = 0.0
+    if kind == L.KIND_DIFFUSE:
+        fac, k = diffuse_factor(mo, mi)
+        if same_side:
+            vr = F[row, j] * fac + F[row + 3, j] * k
+            vg = F[row + 1, j] * fac + F[row + 4, j] * k
+            vb = F[row + 2, j] * fac + F[row + 5, j] * k
+        lpdf = cosine_pdf(mi)
+    elif kind == L.KIND_HIGHLIGHT:
+        tx = F[fr + 3, j]
+        ty = F[fr + 4, j]
+        tz = F[fr + 5, j]
+        p_t = F[row + L.F_P_T, j]
+        p_b = F[row + L.F_P_B, j]
+        if same_side:
+            lobe, f5 = highlight_eval(p_t, p_b, coord, F[row + L.F_ETA, j], norm_tab, nx, ny, nz, tx, ty, tz,
+                                      wox, woy, woz, wix, wiy, wiz)
+            vr = lobe * (F[row, j] + (F[row + 3, j] - F[row, j]) * f5)
+            vg = lobe * (F[row + 1, j] + (F[row + 4, j] - F[row + 1, j]) * f5)
+            vb = lobe * (F[row + 2, j] + (F[row + 5, j] - F[row + 2, j]) * f5)
+        if want_pdf and sel > 0.0:
+            lpdf = highlight_pdf(p_t, p_b, nx, ny, nz, tx, ty, tz, wox, woy, woz, wix, wiy, wiz)
+    elif kind == L.KIND_TRANSMITTED_DIFFUSE:
+        if (not same_side) and mo > 0.0:
+            k_t = max(-mi, 0.0) * INV_PI
+            vr = F[row, j] * k_t
+            vg = F[row + 1, j] * k_t
+            vb = F[row + 2, j] * k_t
+        lpdf = cosine_pdf(-mi)
+    else:
+        value, lpdf = transmit_value_pdf(F[row + L.F_P_T, j], F[row + L.F_ETA, j], nx, ny, nz,
+                                         wox, woy, woz, wix, wiy, wiz)
+        if (mi > 0.0) == same_side:
+            vr = value * sr
+            vg = value * sg
+            vb = value * sb
+    return vr, vg, vb, sel, lpdf
+
+
+@numba.njit(**_jit)
 def eval_pdf_point(F, slot_row, slot_frame, norm_tab, fresnel_tab, j,
-                   wox, woy, woz, wix, wiy, wiz):
+                   wox, woy, woz, wix, wiy, wiz, want_pdf=True):
     """BSDF·|cos θi| (rgb) and the sampling pdf of one point's lobe set."""
     fo = F[0, j] * wox + F[1, j] * woy + F[2, j] * woz
     fi = F[0, j] * wix + F[1, j] * wiy + F[2, j] * wiz
@@ -356,55 +413,13 @@ def eval_pdf_point(F, slot_row, slot_frame, norm_tab, fresnel_tab, j,
         row = slot_row[base + k]
         if row < 0:
             continue
-        fr = slot_frame[base + k]
-        nx = sgn * F[fr, j]
-        ny = sgn * F[fr + 1, j]
-        nz = sgn * F[fr + 2, j]
-        mo = nx * wox + ny * woy + nz * woz
-        mi = nx * wix + ny * wiy + nz * wiz
-        kind = _SLOT_KIND[k]
-        coord = F[row + L.F_TABLE, j]
-        sr, sg, sb = _lobe_weight(kind, F, row, j, mo, coord, fresnel_tab)
-        sel = max((sr + sg + sb) * (1.0 / 3.0), 0.0)
+        r, g, b, sel, lpdf = slot_value_pdf(_SLOT_KIND[k], F, row, slot_frame[base + k], j, sgn, same_side,
+                                            norm_tab, fresnel_tab, wox, woy, woz, wix, wiy, wiz, want_pdf)
+        vr += r
+        vg += g
+        vb += b
         total += sel
-        if kind == L.KIND_DIFFUSE:
-            fac, lpdf = diffuse_factor(mo, mi)
-            if same_side:
-                vr += F[row, j] * fac + F[row + 3, j] * lpdf
-                vg += F[row + 1, j] * fac + F[row + 4, j] * lpdf
-                vb += F[row + 2, j] * fac + F[row + 5, j] * lpdf
-            pdf += sel * cosine_pdf(mi)
-        elif kind == L.KIND_HIGHLIGHT:
-            tx = F[fr + 3, j]
-            ty = F[fr + 4, j]
-            tz = F[fr + 5, j]
-            p_t = F[row + L.F_P_T, j]
-            p_b = F[row + L.F_P_B, j]
-            if same_side:
-                lobe, f5 = highlight_eval(p_t, p_b, coord, F[row + L.F_ETA, j], norm_tab, nx, ny, nz, tx, ty, tz,
-                                          wox, woy, woz, wix, wiy, wiz)
-                vr += lobe * (F[row, j] + (F[row + 3, j] - F[row, j]) * f5)
-                vg += lobe * (F[row + 1, j] + (F[row + 4, j] - F[row + 1, j]) * f5)
-                vb += lobe * (F[row + 2, j] + (F[row + 5, j] - F[row + 2, j]) * f5)
-            if sel > 0.0:
-                pdf += sel * highlight_pdf(p_t, p_b, nx, ny, nz, tx, ty, tz, wox, woy, woz, wix, wiy, wiz)
-        elif kind == L.KIND_TRANSMITTED_DIFFUSE:
-            if (not same_side) and mo > 0.0:
-                k_t = max(-mi, 0.0) * INV_PI
-                vr += F[row, j] * k_t
-                vg += F[row + 1, j] * k_t
-                vb += F[row + 2, j] * k_t
-            pdf += sel * cosine_pdf(-mi)
-        else:
-            p = F[row + L.F_P_T, j]
-            eta = F[row + L.F_ETA, j]
-            value, lpdf = transmit_value_pdf(p, eta, nx, ny, nz, wox, woy, woz, wix, wiy, wiz)
-            tir_side = (mi > 0.0)
-            if tir_side == same_side:
-                vr += value * sr
-                vg += value * sg
-                vb += value * sb
-            pdf += sel * lpdf
+        pdf += sel * lpdf
     if total > 0.0:
         pdf /= total
     else:
@@ -482,7 +497,7 @@ def eval_pdf_points(F, slot_row, slot_frame, norm_tab, fresnel_tab,
     stride = 1 if F.shape[1] > 1 else 0
     for i in numba.prange(n):
         vr, vg, vb, pdf = eval_pdf_point(F, slot_row, slot_frame, norm_tab, fresnel_tab, i * stride,
-                                         wox[i], woy[i], woz[i], wix[i], wiy[i], wiz[i])
+                                         wox[i], woy[i], woz[i], wix[i], wiy[i], wiz[i], want_pdf)
         out_r[i] = vr
         out_g[i] = vg
         out_b[i] = vb
@@ -542,3 +557,199 @@ def albedo_points(F, slot_row, slot_frame, norm_tab, fresnel_tab, wox, woy, woz,
         trans[i, 1] = tg * inv
         trans[i, 2] = tb * inv
 
+
+
+# --- chunked, vectorized eval/pdf ------------------------------------------------
+#
+# Scalar lobe code is latency bound (a chain of square roots, divisions and
+# exps per lobe). The chunked kernel walks lobes outside and a chunk of points
+# inside, so each inner loop is straight-line arithmetic over separate x/y/z
+# arrays that LLVM vectorizes. ``stride`` is 0 when one lobe set is shared by
+# the batch (its fields become loop invariants) and 1 when every point has its
+# own; ``numba.literally`` compiles one version of each.
+
+CHUNK = 512
+
+
+@numba.njit(**_jit)
+def _diffuse_chunk(F, row, fr, stride, sgn, lo, hi, face_same, face_on, wox, woy, woz, wix, wiy, wiz,
+                   out_r, out_g, out_b, sel_tot, pdf_acc, want_pdf):
+    for i in range(lo, hi):
+        j = i * stride
+        q = i - lo
+        nx = sgn * F[fr, j]
+        ny = sgn * F[fr + 1, j]
+        nz = sgn * F[fr + 2, j]
+        mo = nx * wox[i] + ny * woy[i] + nz * woz[i]
+        mi = nx * wix[i] + ny * wiy[i] + nz * wiz[i]
+        ok = (mo > 0.0) & (mi > 0.0)
+        go = 1.0 - pow5(1.0 - mo)
+        gi = 1.0 - pow5(1.0 - mi)
+        k = mi * INV_PI
+        w = face_same[q] if ok else 0.0
+        gg = go * gi
+        out_r[i] += w * (F[row, j] * gg + F[row + 3, j]) * k
+        out_g[i] += w * (F[row + 1, j] * gg + F[row + 4, j]) * k
+        out_b[i] += w * (F[row + 2, j] * gg + F[row + 5, j]) * k
+        if want_pdf:
+            cs = (F[row, j] + F[row + 1, j] + F[row + 2, j]) * (1.0 / 3.0)
+            cm = (F[row + 3, j] + F[row + 4, j] + F[row + 5, j]) * (1.0 / 3.0)
+            sel = max(cs * go * DIFFUSE_AVERAGE + cm, 0.0) if mo > 0.0 else 0.0
+            sel *= face_on[q]
+            sel_tot[q] += sel
+            pdf_acc[q] += sel * (k if mi > 0.0 else 0.0)
+
+
+@numba.njit(**_jit)
+def _highlight_iso_chunk(F, row, fr, stride, sgn, lo, hi, face_same, face_on, norm_tab,
+                         wox, woy, woz, wix, wiy, wiz, out_r, out_g, out_b, sel_tot, pdf_acc, want_pdf):
+    """Isotropic reflected highlight, branch free."""
+    for i in range(lo, hi):
+        j = i * stride
+        q = i - lo
+        nx = sgn * F[fr, j]
+        ny = sgn * F[fr + 1, j]
+        nz = sgn * F[fr + 2, j]
+        p = F[row + L.F_P_T, j]
+        coord = F[row + L.F_TABLE, j]
+        d4 = p * (0.25 * INV_PI) / (1.0 - exp_neg(-p))
+        ox = wox[i]
+        oy = woy[i]
+        oz = woz[i]
+        ix = wix[i]
+        iy = wiy[i]
+        iz = wiz[i]
+        mo = nx * ox + ny * oy + nz * oz
+        mi = nx * ix + ny * iy + nz * iz
+        hx = ox + ix
+        hy = oy + iy
+        hz = oz + iz
+        inv = 1.0 / math.sqrt(max(hx * hx + hy * hy + hz * hz, 1e-30))
+        hn = (hx * nx + hy * ny + hz * nz) * inv
+        hwo = (hx * ox + hy * oy + hz * oz) * inv
+        d = d4 * exp_neg(-p * max(1.0 - hn * hn, 0.0))
+        ok = (mo > 0.0) & (mi > 0.0)
+        nn = table_lookup(norm_tab, coord, mi) * table_lookup(norm_tab, coord, mo)
+        lobe = d / max(mi + mo - mi * mo, 1e-30) * nn * mi
+        lobe = lobe * face_same[q] if ok else 0.0
+        f5 = pow5(max(0.0, 1.0 - hwo))
+        out_r[i] += lobe * (F[row, j] + (F[row + 3, j] - F[row, j]) * f5)
+        out_g[i] += lobe * (F[row + 1, j] + (F[row + 4, j] - F[row + 1, j]) * f5)
+        out_b[i] += lobe * (F[row + 2, j] + (F[row + 5, j] - F[row + 2, j]) * f5)
+        if want_pdf:
+            f5o = pow5(max(0.0, 1.0 - mo))
+            sel = ((F[row, j] + F[row + 1, j] + F[row + 2, j]) * (1.0 - f5o)
+                   + (F[row + 3, j] + F[row + 4, j] + F[row + 5, j]) * f5o) * (1.0 / 3.0)
+            sel = max(sel, 0.0) * face_on[q] if mo > 0.0 else 0.0
+            # direct half vector, and the fold of the below-horizon samples
+            direct = d * hn / max(hwo, 1e-12)
+            fx = ix - 2.0 * mi * nx
+            fy = iy - 2.0 * mi * ny
+            fz = iz - 2.0 * mi * nz
+            gx = ox + fx
+            gy = oy + fy
+            gz = oz + fz
+            ginv = 1.0 / math.sqrt(max(gx * gx + gy * gy + gz * gz, 1e-30))
+            gn = abs(gx * nx + gy * ny + gz * nz) * ginv
+            gwo = abs(gx * ox + gy * oy + gz * oz) * ginv
+            folded = d4 * exp_neg(-p * max(1.0 - gn * gn, 0.0)) * gn / max(gwo, 1e-12)
+            folded = folded if gwo > 1e-12 else 0.0
+            lpdf = direct + folded if mi > 0.0 else 0.0
+            sel_tot[q] += sel
+            pdf_acc[q] += sel * lpdf
+
+
+@numba.njit(**_jit)
+def _generic_chunk(kind, F, row, fr, stride, sgn, lo, hi, same, face_on, norm_tab, fresnel_tab,
+                   wox, woy, woz, wix, wiy, wiz, out_r, out_g, out_b, sel_tot, pdf_acc, want_pdf):
+    """Any slot through the scalar lobe functions (anisotropic, transmitted)."""
+    for i in range(lo, hi):
+        q = i - lo
+        if face_on[q] == 0.0:
+            continue
+        r, g, b, sel, lpdf = slot_value_pdf(kind, F, row, fr, i * stride, sgn, same[q] > 0.0, norm_tab,
+                                            fresnel_tab, wox[i], woy[i], woz[i], wix[i], wiy[i], wiz[i], want_pdf)
+        out_r[i] += r
+        out_g[i] += g
+        out_b[i] += b
+        sel_tot[q] += sel
+        pdf_acc[q] += sel * lpdf
+
+
+@numba.njit(**_jit)
+def _isotropic(F, row, stride, n):
+    if stride == 0:
+        return F[row + L.F_P_T, 0] == F[row + L.F_P_B, 0]
+    for i in range(n):
+        if F[row + L.F_P_T, i] != F[row + L.F_P_B, i]:
+            return False
+    return True
+
+
+@numba.njit(parallel=True, **_jit)
+def _eval_pdf_chunked(F, slot_row, slot_frame, norm_tab, fresnel_tab, wox, woy, woz, wix, wiy, wiz,
+                      out_r, out_g, out_b, out_pdf, want_pdf, stride):
+    numba.literally(stride)
+    n = wox.size
+    n_chunks = (n + CHUNK - 1) // CHUNK
+    iso = np.zeros(L.N_SLOTS, dtype=np.bool_)
+    for s in range(L.N_SLOTS):
+        if slot_row[s] >= 0 and _SLOT_KIND[s % L.SLOTS_PER_FACE] == L.KIND_HIGHLIGHT:
+            iso[s] = _isotropic(F, slot_row[s], stride, n)
+    for c in numba.prange(n_chunks):
+        lo = c * CHUNK
+        hi = min(n, lo + CHUNK)
+        m = hi - lo
+        front = np.empty(m, dtype=F.dtype)
+        same = np.empty(m, dtype=F.dtype)
+        sel_tot = np.zeros(m, dtype=F.dtype)
+        pdf_acc = np.zeros(m, dtype=F.dtype)
+        n_front = 0
+        for i in range(lo, hi):
+            j = i * stride
+            fo = F[0, j] * wox[i] + F[1, j] * woy[i] + F[2, j] * woz[i]
+            fi = F[0, j] * wix[i] + F[1, j] * wiy[i] + F[2, j] * wiz[i]
+            front[i - lo] = 1.0 if fo >= 0.0 else 0.0
+            same[i - lo] = 1.0 if (fo >= 0.0) == (fi >= 0.0) else 0.0
+            n_front += 1 if fo >= 0.0 else 0
+            out_r[i] = 0.0
+            out_g[i] = 0.0
+            out_b[i] = 0.0
+        for face in range(2):
+            if (face == 0 and n_front == 0) or (face == 1 and n_front == m):
+                continue
+            sgn = 1.0 if face == 0 else -1.0
+            on = np.empty(m, dtype=F.dtype)
+            face_same = np.empty(m, dtype=F.dtype)
+            for q in range(m):
+                on[q] = front[q] if face == 0 else 1.0 - front[q]
+                face_same[q] = on[q] * same[q]
+            for k in range(L.SLOTS_PER_FACE):
+                s = face * L.SLOTS_PER_FACE + k
+                row = slot_row[s]
+                if row < 0:
+                    continue
+                fr = slot_frame[s]
+                kind = _SLOT_KIND[k]
+                if kind == L.KIND_DIFFUSE:
+                    _diffuse_chunk(F, row, fr, stride, sgn, lo, hi, face_same, on, wox, woy, woz, wix, wiy, wiz,
+                                   out_r, out_g, out_b, sel_tot, pdf_acc, want_pdf)
+                elif kind == L.KIND_HIGHLIGHT and iso[s]:
+                    _highlight_iso_chunk(F, row, fr, stride, sgn, lo, hi, face_same, on, norm_tab,
+                                         wox, woy, woz, wix, wiy, wiz, out_r, out_g, out_b, sel_tot, pdf_acc,
+                                         want_pdf)
+                else:
+                    _generic_chunk(kind, F, row, fr, stride, sgn, lo, hi, same, on, norm_tab, fresnel_tab,
+                                   wox, woy, woz, wix, wiy, wiz, out_r, out_g, out_b, sel_tot, pdf_acc, want_pdf)
+        if want_pdf:
+            for i in range(lo, hi):
+                t = sel_tot[i - lo]
+                out_pdf[i] = pdf_acc[i - lo] / t if t > 0.0 else 0.0
+
+
+def eval_pdf_chunked(F, slot_row, slot_frame, norm_tab, fresnel_tab, wox, woy, woz, wix, wiy, wiz,
+                     out_r, out_g, out_b, out_pdf, want_pdf):
+    """Vectorized eval (and pdf) over N directions; same results as :func:`eval_pdf_points`."""
+    stride = 1 if F.shape[1] > 1 else 0
+    return _eval_pdf_chunked(F, slot_row, slot_frame, norm_tab, fresnel_tab, wox, woy, woz, wix, wiy, wiz,
+                             out_r, out_g, out_b, out_pdf, bool(want_pdf), stride)

@@ -120,12 +120,31 @@ _DIFFUSE_AVG2 = (20.0 / 21.0) ** 2
 
 
 def _average_color(lobe: Lobe, cat: str) -> np.ndarray:
-    """Cosine-weighted hemispherical average color of a lobe (P, 3)."""
+    """Cosine-weighted hemispherical average color of a lobe (P, 3).
+
+    Transmitted highlights seen from inside a solid (η < 1) only pass within
+    the critical cone: a cosine-weighted share η² of the hemisphere; the rest
+    is totally reflected.
+    """
     if cat == "D":
         return lobe.cperp * _DIFFUSE_AVG2 + lobe.cpar
     if cat == "TD":
         return lobe.cperp
-    return lobe.cperp + (lobe.cpar - lobe.cperp) / 21.0
+    avg = lobe.cperp + (lobe.cpar - lobe.cperp) / 21.0
+    if cat in ("TS", "TR"):
+        avg = avg * np.minimum(lobe.eta, 1.0)[:, None] ** 2
+    return avg
+
+
+def _trapped_reflectance(t_up: dict, P) -> np.ndarray:
+    """Share of diffuse light from below that a coat sends back down (P, 3):
+    its totally reflected part (outside the critical cone)."""
+    out = np.zeros((P, 3))
+    for cat in ("TS", "TR"):
+        for lobe in t_up[cat]:
+            full = lobe.cperp + (lobe.cpar - lobe.cperp) / 21.0
+            out += full * (1.0 - np.minimum(lobe.eta, 1.0)[:, None] ** 2)
+    return out
 
 
 def lobe_energy(lobe: Lobe, cat: str) -> np.ndarray:
@@ -241,8 +260,13 @@ def _over(top: dict, below: dict, alpha, P) -> dict:
     return out
 
 
-def _interact(lobes_cats, P):
-    """One path through the interaction table: [(lobe, cat), ...] in the order light meets them."""
+def _interact(lobes_cats, P, trapped=None):
+    """One path through the interaction table: [(lobe, cat), ...] in the order light meets them.
+
+    ``trapped`` is the coat's downward reflectance for diffuse light from
+    below; a diffuse result bounces between it and the diffuse beneath, summed
+    in closed form: × 1 / (1 − A·R).
+    """
     cls = min(_CLASS[c] for _, c in lobes_cats)
     transmitted_result = all(c in _TRANSMITTED for _, c in lobes_cats)
     names = _TRANSMITTED if transmitted_result else _REFLECTED
@@ -260,6 +284,8 @@ def _interact(lobes_cats, P):
         elif others and all(c in ("TS", "TR") for _, c in others):
             # through a smooth interface both ways: the coat's Fresnel shapes the
             # diffuse (it fades at grazing, where the coat reflects everything)
+            if trapped is not None and base_cat == "D":
+                energy = energy / (1.0 - np.clip(_average_color(base, base_cat) * trapped, 0.0, 0.999))
             cperp = energy / _DIFFUSE_AVG2
             cpar = np.zeros((P, 3))
         elif base_cat == "D":
@@ -273,10 +299,19 @@ def _interact(lobes_cats, P):
     cpar = np.ones((P, 3))
     s_t = np.zeros(P)
     s_b = np.zeros(P)
+    # a lobe seen through a refracting interface above it is magnified: a cone
+    # of width c inside leaves about η·c wide, so its sin²(c/2) scales by η²
+    first = lobes_cats[0]
+    magnify = np.ones(P)
+    if not transmitted_result and first[1] in ("TS", "TR"):
+        magnify = np.maximum(first[0].eta, 1.0) ** 2
     for lobe, c in lobes_cats:
         cperp = cperp * lobe.cperp
         cpar = cpar * lobe.cpar
         a, b = _sin2(lobe, c)
+        if lobe is base and not transmitted_result:
+            a = a * magnify
+            b = b * magnify
         s_t = s_t + a
         s_b = s_b + b
     # cones only widen: sin²(c/2) adds at each pass, capped at sin²(60°)
@@ -303,13 +338,14 @@ def _coat(top: dict, t_up: dict, bottom: dict, bottom_t: dict, P) -> dict:
     out.update({cat: [] for cat in _TRANSMITTED})
     downs = [(l, c) for c in _TRANSMITTED for l in top[c] if _alive(l)]
     ups = [(l, c) for c in _TRANSMITTED for l in t_up[c] if _alive(l)]
+    trapped = _trapped_reflectance(t_up, P)
     for d in downs:
         for c in _REFLECTED:
             for b in bottom[c]:
                 if not _alive(b):
                     continue
                 for u in ups:
-                    cat, lobe = _interact([d, (b, c), u], P)
+                    cat, lobe = _interact([d, (b, c), u], P, trapped)
                     out[cat].append(lobe)
         for c in _TRANSMITTED:
             for b in bottom_t[c]:
