@@ -23,6 +23,7 @@ bench: $(STAMP)
 
 tables: $(STAMP)
 	$(PY) -m usdsmits.model.tables.precompute
+	$(PY) -m usdsmits.model.tables.precompute_aniso
 	find usdsmits -name "*.nbi" -delete -o -name "*.nbc" -delete
 
 clean:

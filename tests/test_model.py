@@ -21,6 +21,8 @@ VIEW_DEGREES = (0.0, 30.0, 60.0, 80.0)
 RANDOM_VIEW_SEED = 7
 # Documented albedo band of one highlight lobe alone (cones 0.1°–120°, views 0°–85°).
 ISOTROPIC_BAND = (0.997, 1.001)
+# Anisotropic lobes (|a| ≤ 1, any azimuth): measured [0.994, 1.002] with this quadrature.
+ANISOTROPIC_BAND = (0.99, 1.003)
 
 
 def view(deg, azimuth=0.0):
@@ -50,6 +52,18 @@ def test_highlight_lobe_albedo_stays_in_documented_band(cone):
     for deg in np.linspace(0.0, 85.0, 16):
         a = lobe_albedo(lobes, L.REFLECTION[0], view(deg), n_a=300, n_b=300)[0][0]
         assert ISOTROPIC_BAND[0] <= a <= ISOTROPIC_BAND[1], (cone, deg, a)
+
+
+@pytest.mark.parametrize("anisotropy", [0.25, -0.5, 1.0])
+def test_anisotropic_lobe_albedo_stays_in_documented_band(anisotropy):
+    for cone in (0.5, 30.0, 120.0):
+        params = us.SmitsParams(color=(1, 1, 1), metallic=1.0, roughness=0.0, reflection_size=cone / 0.5,
+                                anisotropy=anisotropy, anisotropy_rotation=0.1)
+        lobes = us.lobes_from_params(params, dtype=np.float64)
+        for deg in (0.0, 45.0, 85.0):
+            for az in (0.0, 0.7, 1.6):
+                a = lobe_albedo(lobes, L.REFLECTION[0], view(deg, az), n_a=160, n_b=160)[0][0]
+                assert ANISOTROPIC_BAND[0] <= a <= ANISOTROPIC_BAND[1], (cone, deg, az, a)
 
 
 def test_public_albedo_estimate_matches_quadrature():

@@ -62,8 +62,7 @@ def _count(lobes, *arrays):
 
 def _expanded(lobes, n):
     """Kernel arguments with per-point fields expanded when only the directions vary."""
-    F, slot_row, slot_frame, norm_tab, fresnel_tab = lobes.kernel_args()
-    return F, slot_row, slot_frame, norm_tab, fresnel_tab
+    return lobes.kernel_args()
 
 
 def eval_pdf_bsdf(lobes: LobeSet, wo, wi, want_pdf=True):

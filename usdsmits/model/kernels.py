@@ -21,7 +21,7 @@ import numba
 import numpy as np
 
 from usdsmits.model import layout as L
-from usdsmits.model.tables import highlight_tables
+from usdsmits.model.aniso_norm import aniso_norm_dir
 
 __all__ = [
     "exp_neg",
@@ -42,9 +42,6 @@ _jit = dict(cache=True, nogil=True, fastmath=True, error_model="numpy")
 # an out-of-line call in a loop body stops LLVM from vectorizing it
 _inline = dict(_jit, inline="always")
 _SLOT_KIND = np.array(L.SLOT_KIND, dtype=np.int32)
-# Table rows per unit of log p. Numba freezes it into the cached kernels:
-# `make tables` clears the kernel cache after regenerating the table.
-_LOG_P_STEP = float(highlight_tables().log_p_step)
 
 
 @numba.njit(**_inline)
@@ -141,7 +138,7 @@ def gaussian_d(p_t, p_b, ht, hb):
 
 
 @numba.njit(**_jit)
-def highlight_eval(p_t, p_b, coord_t, coord_b, norm_tab, nx, ny, nz, tx, ty, tz, wox, woy, woz, wix, wiy, wiz):
+def highlight_eval(p_t, p_b, coord_t, coord_b, norm_tab, aniso_tab, nx, ny, nz, tx, ty, tz, wox, woy, woz, wix, wiy, wiz):
     """Normalized lobe G·N(μi)·N(μo)·μi and the Schlick blend (1 − h·wo)⁵."""
     mo = nx * wox + ny * woy + nz * woz
     mi = nx * wix + ny * wiy + nz * wiz
@@ -162,19 +159,15 @@ def highlight_eval(p_t, p_b, coord_t, coord_b, norm_tab, nx, ny, nz, tx, ty, tz,
     hwo = hx * wox + hy * woy + hz * woz
     d = gaussian_d(p_t, p_b, ht, hb)
     g = d / (4.0 * (mi + mo - mi * mo))
-    # Anisotropic lobes: each direction's factor is indexed by the exponent
-    # along its own azimuth (geometric blend of p_t, p_b), so the product
-    # stays reciprocal and a wide axis is normalized as a wide lobe.
-    ci = _azimuth_coord(coord_t, coord_b, wix * tx + wiy * ty + wiz * tz, wix * bx + wiy * by + wiz * bz)
-    co = _azimuth_coord(coord_t, coord_b, wox * tx + woy * ty + woz * tz, wox * bx + woy * by + woz * bz)
-    nn = table_lookup(norm_tab, ci, mi) * table_lookup(norm_tab, co, mo)
+    if p_t == p_b:
+        nn = table_lookup(norm_tab, coord_t, mi) * table_lookup(norm_tab, coord_t, mo)
+    else:
+        # anisotropic: N(μ, azimuth; p_t, p_b) from its own Sinkhorn table
+        # (coord_t = row coordinate, coord_b = signed anisotropy β, see aniso_norm)
+        nn = aniso_norm_dir(aniso_tab, coord_t, coord_b, mi, wix * tx + wiy * ty + wiz * tz,
+                            wix * bx + wiy * by + wiz * bz) * aniso_norm_dir(
+            aniso_tab, coord_t, coord_b, mo, wox * tx + woy * ty + woz * tz, wox * bx + woy * by + woz * bz)
     return g * nn * mi, pow5(max(0.0, 1.0 - hwo))
-
-
-@numba.njit(**_jit)
-def _azimuth_coord(coord_t, coord_b, wt, wb):
-    c2 = (wt * wt + 0.5e-12) / (wt * wt + wb * wb + 1e-12)
-    return coord_b + (coord_t - coord_b) * c2
 
 
 @numba.njit(**_jit)
@@ -342,7 +335,7 @@ def _lobe_weight(kind, F, row, j, mo, coord_fresnel, fresnel_tab):
 
 
 @numba.njit(**_jit)
-def slot_value_pdf(kind, F, row, fr, j, sgn, same_side, norm_tab, fresnel_tab,
+def slot_value_pdf(kind, F, row, fr, j, sgn, same_side, norm_tab, fresnel_tab, aniso_tab,
                    wox, woy, woz, wix, wiy, wiz, want_pdf):
     """One slot: value (rgb), selection weight and the slot's own sampling pdf."""
     nx = sgn * F[fr, j]
@@ -371,7 +364,7 @@ def slot_value_pdf(kind, F, row, fr, j, sgn, same_side, norm_tab, fresnel_tab,
         p_t = F[row + L.F_P_T, j]
         p_b = F[row + L.F_P_B, j]
         if same_side:
-            lobe, f5 = highlight_eval(p_t, p_b, coord, F[row + L.F_ETA, j], norm_tab, nx, ny, nz, tx, ty, tz,
+            lobe, f5 = highlight_eval(p_t, p_b, coord, F[row + L.F_ETA, j], norm_tab, aniso_tab, nx, ny, nz, tx, ty, tz,
                                       wox, woy, woz, wix, wiy, wiz)
             vr = lobe * (F[row, j] + (F[row + 3, j] - F[row, j]) * f5)
             vg = lobe * (F[row + 1, j] + (F[row + 4, j] - F[row + 1, j]) * f5)
@@ -396,7 +389,7 @@ def slot_value_pdf(kind, F, row, fr, j, sgn, same_side, norm_tab, fresnel_tab,
 
 
 @numba.njit(**_jit)
-def eval_pdf_point(F, slot_row, slot_frame, norm_tab, fresnel_tab, j,
+def eval_pdf_point(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, j,
                    wox, woy, woz, wix, wiy, wiz, want_pdf=True):
     """BSDF·|cos θi| (rgb) and the sampling pdf of one point's lobe set."""
     fo = F[0, j] * wox + F[1, j] * woy + F[2, j] * woz
@@ -414,7 +407,7 @@ def eval_pdf_point(F, slot_row, slot_frame, norm_tab, fresnel_tab, j,
         if row < 0:
             continue
         r, g, b, sel, lpdf = slot_value_pdf(_SLOT_KIND[k], F, row, slot_frame[base + k], j, sgn, same_side,
-                                            norm_tab, fresnel_tab, wox, woy, woz, wix, wiy, wiz, want_pdf)
+                                            norm_tab, fresnel_tab, aniso_tab, wox, woy, woz, wix, wiy, wiz, want_pdf)
         vr += r
         vg += g
         vb += b
@@ -428,7 +421,7 @@ def eval_pdf_point(F, slot_row, slot_frame, norm_tab, fresnel_tab, j,
 
 
 @numba.njit(**_jit)
-def sample_point(F, slot_row, slot_frame, norm_tab, fresnel_tab, j, wox, woy, woz, u0, u1, u2):
+def sample_point(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, j, wox, woy, woz, u0, u1, u2):
     """One sample: (wi, weight rgb, pdf, lobe id)."""
     fo = F[0, j] * wox + F[1, j] * woy + F[2, j] * woz
     sgn = 1.0 if fo >= 0.0 else -1.0
@@ -482,7 +475,7 @@ def sample_point(F, slot_row, slot_frame, norm_tab, fresnel_tab, j, wox, woy, wo
     wx *= inv
     wy *= inv
     wz *= inv
-    vr, vg, vb, pdf = eval_pdf_point(F, slot_row, slot_frame, norm_tab, fresnel_tab, j,
+    vr, vg, vb, pdf = eval_pdf_point(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, j,
                                      wox, woy, woz, wx, wy, wz)
     if pdf <= 0.0:
         return wx, wy, wz, 0.0, 0.0, 0.0, 0.0, base + k
@@ -491,12 +484,12 @@ def sample_point(F, slot_row, slot_frame, norm_tab, fresnel_tab, j, wox, woy, wo
 
 
 @numba.njit(parallel=True, **_jit)
-def eval_pdf_points(F, slot_row, slot_frame, norm_tab, fresnel_tab,
+def eval_pdf_points(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab,
                     wox, woy, woz, wix, wiy, wiz, out_r, out_g, out_b, out_pdf, want_pdf):
     n = wox.size
     stride = 1 if F.shape[1] > 1 else 0
     for i in numba.prange(n):
-        vr, vg, vb, pdf = eval_pdf_point(F, slot_row, slot_frame, norm_tab, fresnel_tab, i * stride,
+        vr, vg, vb, pdf = eval_pdf_point(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, i * stride,
                                          wox[i], woy[i], woz[i], wix[i], wiy[i], wiz[i], want_pdf)
         out_r[i] = vr
         out_g[i] = vg
@@ -506,18 +499,18 @@ def eval_pdf_points(F, slot_row, slot_frame, norm_tab, fresnel_tab,
 
 
 @numba.njit(parallel=True, **_jit)
-def sample_points(F, slot_row, slot_frame, norm_tab, fresnel_tab, wox, woy, woz, u0, u1, u2,
+def sample_points(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, wox, woy, woz, u0, u1, u2,
                   wix, wiy, wiz, w_r, w_g, w_b, pdf, lobe):
     n = wox.size
     stride = 1 if F.shape[1] > 1 else 0
     for i in numba.prange(n):
         (wix[i], wiy[i], wiz[i], w_r[i], w_g[i], w_b[i], pdf[i], lobe[i]) = sample_point(
-            F, slot_row, slot_frame, norm_tab, fresnel_tab, i * stride,
+            F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, i * stride,
             wox[i], woy[i], woz[i], u0[i], u1[i], u2[i])
 
 
 @numba.njit(parallel=True, **_jit)
-def albedo_points(F, slot_row, slot_frame, norm_tab, fresnel_tab, wox, woy, woz, samples, shifts,
+def albedo_points(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, wox, woy, woz, samples, shifts,
                   refl, trans):
     """Directional albedo by importance sampling along a rotated Kronecker (R3) sequence."""
     n = wox.size
@@ -539,7 +532,7 @@ def albedo_points(F, slot_row, slot_frame, norm_tab, fresnel_tab, wox, woy, woz,
             u1 = (shifts[i, 1] + a2 * (s + 1)) % 1.0
             u2 = (shifts[i, 2] + a3 * (s + 1)) % 1.0
             wx, wy, wz, xr, xg, xb, pdf, lobe = sample_point(
-                F, slot_row, slot_frame, norm_tab, fresnel_tab, j, wox[i], woy[i], woz[i], u0, u1, u2)
+                F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, j, wox[i], woy[i], woz[i], u0, u1, u2)
             fi = F[0, j] * wx + F[1, j] * wy + F[2, j] * wz
             if (fi >= 0.0) == (fo >= 0.0):
                 rr += xr
@@ -660,7 +653,7 @@ def _highlight_iso_chunk(F, row, fr, stride, sgn, lo, hi, face_same, face_on, no
 
 
 @numba.njit(**_jit)
-def _generic_chunk(kind, F, row, fr, stride, sgn, lo, hi, same, face_on, norm_tab, fresnel_tab,
+def _generic_chunk(kind, F, row, fr, stride, sgn, lo, hi, same, face_on, norm_tab, fresnel_tab, aniso_tab,
                    wox, woy, woz, wix, wiy, wiz, out_r, out_g, out_b, sel_tot, pdf_acc, want_pdf):
     """Any slot through the scalar lobe functions (anisotropic, transmitted)."""
     for i in range(lo, hi):
@@ -668,7 +661,7 @@ def _generic_chunk(kind, F, row, fr, stride, sgn, lo, hi, same, face_on, norm_ta
         if face_on[q] == 0.0:
             continue
         r, g, b, sel, lpdf = slot_value_pdf(kind, F, row, fr, i * stride, sgn, same[q] > 0.0, norm_tab,
-                                            fresnel_tab, wox[i], woy[i], woz[i], wix[i], wiy[i], wiz[i], want_pdf)
+                                            fresnel_tab, aniso_tab, wox[i], woy[i], woz[i], wix[i], wiy[i], wiz[i], want_pdf)
         out_r[i] += r
         out_g[i] += g
         out_b[i] += b
@@ -687,7 +680,7 @@ def _isotropic(F, row, stride, n):
 
 
 @numba.njit(parallel=True, **_jit)
-def _eval_pdf_chunked(F, slot_row, slot_frame, norm_tab, fresnel_tab, wox, woy, woz, wix, wiy, wiz,
+def _eval_pdf_chunked(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, wox, woy, woz, wix, wiy, wiz,
                       out_r, out_g, out_b, out_pdf, want_pdf, stride):
     numba.literally(stride)
     n = wox.size
@@ -739,7 +732,7 @@ def _eval_pdf_chunked(F, slot_row, slot_frame, norm_tab, fresnel_tab, wox, woy, 
                                          wox, woy, woz, wix, wiy, wiz, out_r, out_g, out_b, sel_tot, pdf_acc,
                                          want_pdf)
                 else:
-                    _generic_chunk(kind, F, row, fr, stride, sgn, lo, hi, same, on, norm_tab, fresnel_tab,
+                    _generic_chunk(kind, F, row, fr, stride, sgn, lo, hi, same, on, norm_tab, fresnel_tab, aniso_tab,
                                    wox, woy, woz, wix, wiy, wiz, out_r, out_g, out_b, sel_tot, pdf_acc, want_pdf)
         if want_pdf:
             for i in range(lo, hi):
@@ -747,9 +740,9 @@ def _eval_pdf_chunked(F, slot_row, slot_frame, norm_tab, fresnel_tab, wox, woy, 
                 out_pdf[i] = pdf_acc[i - lo] / t if t > 0.0 else 0.0
 
 
-def eval_pdf_chunked(F, slot_row, slot_frame, norm_tab, fresnel_tab, wox, woy, woz, wix, wiy, wiz,
+def eval_pdf_chunked(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, wox, woy, woz, wix, wiy, wiz,
                      out_r, out_g, out_b, out_pdf, want_pdf):
     """Vectorized eval (and pdf) over N directions; same results as :func:`eval_pdf_points`."""
     stride = 1 if F.shape[1] > 1 else 0
-    return _eval_pdf_chunked(F, slot_row, slot_frame, norm_tab, fresnel_tab, wox, woy, woz, wix, wiy, wiz,
+    return _eval_pdf_chunked(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, wox, woy, woz, wix, wiy, wiz,
                              out_r, out_g, out_b, out_pdf, bool(want_pdf), stride)

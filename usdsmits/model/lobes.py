@@ -30,6 +30,7 @@ from usdsmits.errors import SmitsError
 from usdsmits.model import constants as K
 from usdsmits.model import layout as L
 from usdsmits.model.params import SmitsParams
+from usdsmits.model.aniso_norm import anisotropic_table
 from usdsmits.model.tables import highlight_tables
 
 __all__ = ["Lobe", "LobeSet", "lobes_from_params", "as_unit_vectors"]
@@ -140,6 +141,7 @@ class LobeSet:
 
     def _pack(self):
         tables = highlight_tables()
+        aniso = anisotropic_table()
         P = self.n_points
         rows = [np.broadcast_to(self.face_normal, (P, 3)).T]
         n_rows = L.FACE_ROWS
@@ -167,9 +169,14 @@ class LobeSet:
             if kind == L.KIND_HIGHLIGHT:
                 block[L.F_P_T] = lobe.p_t
                 block[L.F_P_B] = lobe.p_b
-                # reflected highlights: table coordinates of p_t and p_b (η is unused)
-                block[L.F_TABLE] = _table_coord(tables, lobe.p_t)
-                block[L.F_ETA] = _table_coord(tables, lobe.p_b)
+                # reflected highlights (η is unused): isotropic lobes store their row of
+                # the isotropic table twice; anisotropic ones the row coordinate and the
+                # signed anisotropy of the anisotropic table (usdsmits.model.aniso_norm)
+                iso_coord = _table_coord(tables, lobe.p_t)
+                a_coord, b_signed = aniso.coords(lobe.p_t, lobe.p_b)
+                aniso_lobe = np.broadcast_to(lobe.p_t != lobe.p_b, (P,))
+                block[L.F_TABLE] = np.where(aniso_lobe, a_coord, iso_coord)
+                block[L.F_ETA] = np.where(aniso_lobe, b_signed, iso_coord)
             elif kind == L.KIND_TRANSMITTED_HIGHLIGHT:
                 block[L.F_P_T] = lobe.p_t
                 block[L.F_P_B] = lobe.p_t
@@ -183,12 +190,13 @@ class LobeSet:
         self.slot_row = slot_row
         self.slot_frame = slot_frame
         self.norm_table, self.fresnel_table, _, _ = tables.grid(self.dtype)
+        self.aniso_table = aniso.grid(self.dtype)
 
     def astype(self, dtype) -> "LobeSet":
         return LobeSet(self.lobes, self.face_normal, dtype=dtype, emission=self.emission, opacity=self.opacity)
 
     def kernel_args(self):
-        return (self.F, self.slot_row, self.slot_frame, self.norm_table, self.fresnel_table)
+        return (self.F, self.slot_row, self.slot_frame, self.norm_table, self.fresnel_table, self.aniso_table)
 
     def active(self):
         """Names of the occupied lobe ids."""

@@ -19,42 +19,73 @@ lobe needs N(μ, φ), φ the azimuth of the direction in the tangent frame.
 Parameterization. N depends only on the lobe's shape, i.e. on (p_t, p_b):
 
 - g = √(p_t·p_b), the geometric-mean exponent (the isotropic p of the layer
-  when the axes are not clipped), on a uniform ln g grid over the whole range
-  of :mod:`.precompute` (cones 120° to 0.05°);
-- α = (1 − √(p_lo/p_hi))/0.9 ∈ [0, 1] with p_lo = min(p_t, p_b), p_hi = max:
-  the artist |anisotropy| when the axes are not clipped (p_lo = g·k,
-  p_hi = g/k, k = 1 − 0.9|a|); clipped lobes simply get a smaller α;
-- x = √μ (as in the isotropic table) and c = cos²φ measured from the WIDE axis
-  (the one with exponent p_lo): N is even in φ and in φ − π/2, so it is a
-  smooth function of c = (1 + cos 2φ)/2 ∈ [0, 1]. Negative anisotropy (wide
-  bitangent) is the same table with c → 1 − c.
+  when no axis is clipped), over the whole range of :mod:`.precompute`
+  (cones 120° to 0.05°): anisotropy still changes N by ~1e-3 at 85° view for
+  a 0.5° cone with a = 1, so there is no cut-off row. Rows are uniform in
+  ζ = ln g + 4(1 − e^{−(ln g − ln g₀)/2}) (:func:`zeta`): 3× denser at the
+  wide end, where N curves most in ln g;
+- β = log10(p_hi/p_lo)/2 ∈ [0, 1] (p_lo = min(p_t, p_b), p_hi = max), i.e.
+  p_lo = g·k, p_hi = g/k with k = 10^−β (= 1 − 0.9|a| for an unclipped lobe).
+  N follows the wide axis' exponent ln p_lo = ln g + ln k, so a grid uniform
+  in ln k is far better than one uniform in |a| (which crowds the change
+  into |a| → 1); clipped lobes simply get a smaller β;
+- x = √μ (as in the isotropic table);
+- s = |w_n|/(|w_w| + |w_n|) = tanφ/(1 + tanφ) ∈ [0, 1], w_w and w_n the
+  direction's components along the wide and the narrow axis. N is even in φ
+  and in φ − π/2 (negative anisotropy is the same table with the axes
+  swapped). At grazing views close to the narrow axis N has features ~0.1 rad
+  wide in φ, which cos²φ (quadratic in φ there) cannot resolve on a uniform
+  grid; s is nearly proportional to φ.
 
-The tabulated nodes use the exact exponents p_lo = g·k, p_hi = g/k (no clip;
-g·k may fall below the 120° exponent at the widest rows, which is a valid
-lobe, so interpolation between rows needs no special case).
+The nodes use the exact exponents p_lo = g·k, p_hi = g/k without the cone
+clip (g·k may fall below the 120° exponent at the widest rows: still a valid
+lobe), so interpolation between rows needs no special case.
 
-Quadrature. The wi integral is done in the sampler's own variables
-(u1, u2) ∈ [0, 1)² (``sample_highlight``): ψ = 2π·u1, (cos φh, sin φh) ∝
-(√p_b cos ψ, √p_t sin ψ), q = p_t cos²φh + p_b sin²φh,
-u = sin²θh = −ln(1 − u2(1 − e^{−q}))/q, for which D(h)(n·h) dωh = du1 du2.
-With dωi = 4|h·wo| dωh,
+Quadrature. The wi integral is done over half vectors with the lobe's own
+measure, D(h)(n·h) dωh = du1 du2 in the sampler's variables of
+``sample_highlight`` (ψ = 2π·u1, tan φh = √(p_t/p_b)·tan ψ,
+q = p_t cos²φh + p_b sin²φh, u = sin²θh = −ln(1 − u2(1 − e^{−q}))/q), and
+dωi = 4|h·wo| dωh, so that
 
     T(N)(wo) = ∫∫ N(wi)·μi·(h·wo) / ((μi + μo − μi μo)·(n·h)) du1 du2
 
-over the h with μi > 0: bounded and continuous at the horizon (the μi factor),
-for any width. u1 is periodic (midpoint rule, spectrally accurate away from
-the horizon cut), u2 uses Gauss–Legendre. For every (g, α) slice the
-discretized operator is assembled once as a dense matrix K over the (x, c)
-nodes, scattering each sample's weight onto the nodes with the bilinear
-weights of the lookup (so the solved table is exactly self-consistent with
-bilinear interpolation in (x, c) inside a slice); the Sinkhorn iterations are
-then matrix–vector products.
+over the h with μi > 0: bounded and continuous at the horizon (the μi factor)
+for any width. Three changes of variable keep the integrand analytic, which
+took the error at 96×96 points from ~1e-3 to ~1e-6 for wide lobes (checked
+against 384×384 and 1024×1024):
+
+- the horizon is found in closed form: μi = A·sin 2θh + μo·cos 2θh with
+  A = sinθo·cos(φh − φo), so θh < θmax = (atan2(A, μo) + π/2)/2, which also
+  implies h·wo > 0; the radial integral stops exactly there;
+- radially, two Gauss–Legendre panels: u ∈ [0, u₁] with u = u₁·v²,
+  u₁ = min(u_max/2, 20/q) (du2 = q e^{−qu}/(1 − e^{−q}) du; the sampler's u2
+  itself has a log singularity at u2 → 1 and √u one at 0), then θh ∈ [θ₁, θmax]
+  in θh (no √(1 − u) branch point near grazing);
+- in azimuth, the sampler's map with r = √(p_t/p_b) squeezes the narrow
+  direction into a small part of ψ for r → 0.1; we use tan φh = √r·tan ψ
+  (midpoint rule, periodic) and carry the ratio of the two φh densities.
+
+For every (g, β) slice the discretized operator is assembled once as a dense
+matrix K over the (x, s) nodes, each sample's weight scattered onto the nodes
+with the weights of the lookup (bilinear in (x, s) on S = N·x, see below), so
+the solution is exactly self-consistent with the lookup inside a slice; the
+Sinkhorn iterations (≤ 17 to 2e-6 from N₀ = 1/√T(1)) are then matrix–vector
+products.
 
 Stored quantity. For narrow lobes N ≈ √((2 − μ)/μ) away from grazing, steep
-in x near 0, so linear interpolation of N itself overshoots (albedo > 1).
-The table stores S = N·x instead (smooth: ≈ √(2 − μ) for narrow lobes, linear
-in x near 0 for wide ones) and the lookup returns S/max(x, x₁) with x₁ the
-first node, i.e. N is held constant below the first node.
+in x near 0; the table stores S = N·x (≈ √(2 − μ) there, linear in x near 0
+for wide lobes) and the lookup returns S/x.
+
+Bias. Multilinear interpolation between (ln g, β) nodes overshoots (N is
+convex there) by up to ~3e-3 in albedo on this grid, while the required band
+is [0.97, 1.001]. Nodes with β ≥ β₁ (the first anisotropic node) are scaled by
+√(1 − ε) (albedo 1 − ε at the nodes), ε = BIAS = 2e-3 for narrow lobes and up
+to 2.5·BIAS at the widest rows (:func:`target_scale`), linearly less below
+β₁; the isotropic β = 0 nodes are left exact, so a = 0 reproduces
+``highlight.npz``.
+
+Cost: 77 × 9 slices (ln g steps 0.07 at 120° to 0.26 at 0.05°) of 65 × 33 nodes, 64 × 64 samples per node, about 4
+minutes on 2 cores; 1.5 M float32 entries, ~5 MB compressed.
 
 Run: ``python -m usdsmits.model.tables.precompute_aniso [--check]``.
 """
@@ -72,31 +103,57 @@ import numpy as np
 
 from usdsmits.model.constants import ANISOTROPY_STRETCH, CONE_MAX_DEGREES, CONE_MIN_DEGREES, cone_to_exponent
 
-N_P = 49  # ln g rows
-N_A = 9  # α = |a| nodes in [0, 1]
+N_P = 77  # ln g rows (step ≈ 0.2)
+N_A = 9  # β nodes in [0, 1], β = log10(p_hi/p_lo)/2 (k = 10^−β)
 N_X = 65  # x = √μ nodes in [0, 1]
-N_C = 9  # c = cos²φ nodes in [0, 1] (φ from the wide axis)
-N_U1 = 96  # midpoint nodes in u1 (periodic azimuth)
-N_U2 = 48  # Gauss–Legendre nodes in u2
+N_C = 33  # s nodes in [0, 1], s = |w_n|/(|w_w| + |w_n|) (w: wide axis, n: narrow axis)
+N_U1 = 64  # midpoint nodes in u1 (periodic azimuth)
+N_U2 = 32  # Gauss–Legendre nodes per radial panel
 MU_FLOOR = 1e-4
 RADIAL_CUT = 20.0  # the radial panel in u ends at RADIAL_CUT/q (tail weight e^-20)
 ITERATIONS = 200
+ZETA_A = 4.0  # row coordinate ζ = ln g + A(1 − e^{−(ln g − ln g₀)/L})
+ZETA_L = 2.0
 TOLERANCE = 2e-6
+# Target albedo 1 − BIAS at anisotropic nodes (β ≥ first node, linear below):
+# multilinear interpolation in (ln g, β) overshoots between nodes by up to
+# ~2·BIAS; the allowed band is asymmetric ([0.97, 1.001]), so aim low.
+BIAS = 2e-3
+BIAS_WIDE = 1.5  # ... times 1 + 1.5·e^{−(ln g − ln g₀)/2} (2.5× at the widest rows)
 
 
-def grids():
+def zeta(log_g, log_g0, a=ZETA_A, length=ZETA_L):
+    """Row coordinate ζ(ln g) = ln g + A·(1 − e^{−(ln g − ln g₀)/L}), uniform over the rows.
+
+    Linear interpolation in ln g overshoots most at the widest lobes (N's
+    curvature in ln g there is ~10× that of narrow lobes), so rows are
+    (1 + A/L) = 3× denser at the wide end, relaxing to uniform in ln g.
+    """
+    return log_g + a * (1.0 - np.exp(-(np.asarray(log_g) - log_g0) / length))
+
+
+def grids(n_p=N_P, n_a=N_A, n_x=N_X, n_c=N_C):
+    """(ln g, β, x, s) nodes; the ln g rows are uniform in :func:`zeta`."""
     p_lo = float(cone_to_exponent(CONE_MAX_DEGREES)) * 0.999
     p_hi = float(cone_to_exponent(CONE_MIN_DEGREES)) * 1.001
-    log_p = np.linspace(math.log(p_lo), math.log(p_hi), N_P)
-    a = np.linspace(0.0, 1.0, N_A)
-    x = np.linspace(0.0, 1.0, N_X)
-    c = np.linspace(0.0, 1.0, N_C)
-    return log_p, a, x, c
+    l0, l1 = math.log(p_lo), math.log(p_hi)
+    z = np.linspace(float(zeta(l0, l0)), float(zeta(l1, l0)), n_p)
+    # invert ζ (monotone) by bisection-free Newton steps
+    log_p = z.copy()
+    for _ in range(50):
+        f = zeta(log_p, l0) - z
+        df = 1.0 + ZETA_A / ZETA_L * np.exp(-(log_p - l0) / ZETA_L)
+        log_p = log_p - f / df
+    log_p[0] = l0
+    beta = np.linspace(0.0, 1.0, n_a)
+    x = np.linspace(0.0, 1.0, n_x)
+    c = np.linspace(0.0, 1.0, n_c)
+    return log_p, beta, x, c
 
 
-def axis_exponents(g, a):
-    """(p_wide, p_narrow) of a table node: g·k and g/k, k = 1 − 0.9·α."""
-    k = 1.0 - ANISOTROPY_STRETCH * a
+def axis_exponents(g, beta):
+    """(p_wide, p_narrow) of a table node: g·k and g/k, k = 10^−β."""
+    k = 10.0 ** (-beta)
     return g * k, g / k
 
 
@@ -126,8 +183,10 @@ def _kernel_matrix(p_t, p_b, x, c, u1, w1, u2, w2):
         ic = j % n_c
         mu_o = max(x[ix] * x[ix], MU_FLOOR)
         sin_o = math.sqrt(max(0.0, 1.0 - mu_o * mu_o))
-        co = math.sqrt(c[ic])
-        so = math.sqrt(max(0.0, 1.0 - c[ic]))
+        # azimuth coordinate s = |w_b|/(|w_t| + |w_b|) = tanφ/(1 + tanφ)
+        ln_ = math.sqrt((1.0 - c[ic]) ** 2 + c[ic] ** 2)
+        co = (1.0 - c[ic]) / ln_
+        so = c[ic] / ln_
         wox = sin_o * co
         woy = sin_o * so
         woz = mu_o
@@ -191,8 +250,7 @@ def _kernel_matrix(p_t, p_b, x, c, u1, w1, u2, w2):
                 fx = xi - kx
                 wx0 = x[kx] * (1.0 - fx) / xw
                 wx1 = x[kx + 1] * fx / xw
-                s2 = wix * wix + wiy * wiy
-                ci = (wix * wix + 0.5e-300) / (s2 + 1e-300) * sc
+                ci = (abs(wiy) + 0.5e-300) / (abs(wix) + abs(wiy) + 1e-300) * sc
                 kc = min(int(ci), n_c - 2)
                 fc = ci - kc
                 b0 = kx * n_c + kc
@@ -227,29 +285,49 @@ def solve_slice(p_wide, p_narrow, x, c, quad, verbose=False):
     return norm.reshape(x.size, c.size), (norm * (K @ norm)).reshape(x.size, c.size), it
 
 
-def solve(verbose=True, n_u1=N_U1, n_u2=N_U2):
-    log_p, a, x, c = grids()
-    quad = quadrature(n_u1, n_u2)
-    norm = np.empty((N_P, N_A, N_X, N_C))
+def solve_grid(log_p, beta, x, c, quad, verbose=True):
+    norm = np.empty((log_p.size, beta.size, x.size, c.size))
     albedo = np.empty_like(norm)
     worst = 0
-    for ip in range(N_P):
+    for ip in range(log_p.size):
         g = math.exp(log_p[ip])
-        for ia in range(N_A):
-            pw, pn = axis_exponents(g, a[ia])
+        for ia in range(beta.size):
+            pw, pn = axis_exponents(g, beta[ia])
             norm[ip, ia], albedo[ip, ia], it = solve_slice(pw, pn, x, c, quad)
             worst = max(worst, it)
         if verbose:
-            print(f"row {ip}/{N_P} (cone {2 * math.degrees(math.asin(math.sqrt(math.log(10) / g))):.3g}°): "
+            print(f"row {ip}/{log_p.size} (cone {2 * math.degrees(math.asin(min(1.0, math.sqrt(math.log(10) / g)))):.3g}°): "
                   f"max |albedo - 1| = {np.abs(albedo[ip] - 1).max():.2e}, iterations <= {worst}", file=sys.stderr)
+    return norm, albedo
+
+
+def target_scale(log_p, beta):
+    """√(1 − ε) per (ln g, β) node: N is scaled by this after solving.
+
+    ε = BIAS·w(g)·min(1, β/β₁), w = 1 + 1.5·e^{−(ln g − ln g₀)/2}: the widest
+    lobes overshoot most between β = 0 (left exact) and β₁.
+    """
+    log_p = np.asarray(log_p, dtype=np.float64)[:, None]
+    beta = np.asarray(beta, dtype=np.float64)[None, :]
+    w = 1.0 + BIAS_WIDE * np.exp(-(log_p - log_p[0, 0]) / ZETA_L)
+    return np.sqrt(1.0 - BIAS * w * np.minimum(1.0, beta * (N_A - 1)))
+
+
+def solve(verbose=True):
+    log_p, beta, x, c = grids()
+    norm, albedo = solve_grid(log_p, beta, x, c, quadrature(), verbose)
+    scale = target_scale(log_p, beta)[:, :, None, None]
+    norm = norm * scale
     # stored: S = N·x (N at x = 0 is not needed by the lookup)
     table = norm * x[None, None, :, None]
     return {
         "log_p": log_p,
-        "a": a,
+        "zeta": np.array([log_p[0], ZETA_A, ZETA_L, (float(zeta(log_p[-1], log_p[0])) - log_p[0]) / (log_p.size - 1)]),
+        "beta": beta,
         "x": x,
-        "c": c,
+        "s": c,
         "table": table.astype(np.float32),
+        "bias": np.float64(BIAS),
         "albedo_error": np.float64(np.abs(albedo - 1.0).max()),
     }
 
