@@ -128,6 +128,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=1_000_000)
     ap.add_argument("--repeat", type=int, default=7)
+    ap.add_argument("--mitsuba-child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     n = args.n
     rng = np.random.default_rng(0)
@@ -143,24 +144,40 @@ def main(argv=None):
     out = np.empty((4, n), np.float32)
     samp = [np.empty(n, np.float32) for _ in range(7)] + [np.empty(n, np.int32)]
 
-    for threads in (1, 2):
+    for threads in (() if args.mitsuba_child else (1, 2)):
         if threads > numba.config.NUMBA_NUM_THREADS:
             continue
         numba.set_num_threads(threads)
         for name, lobes in (("shared", shared), ("per_point", per_point)):
             args_k = lobes.kernel_args()
+            t = median_time(lambda: kernels.eval_pdf_chunked(*args_k, *soa_o, *soa_i, out[0], out[1], out[2],
+                                                             out[3], False), args.repeat)
+            emit(figure="eval", level="kernel", lobes=name, threads=threads, n=n, mevals_per_s=n / t / 1e6)
             t = median_time(lambda: kernels.eval_pdf_points(*args_k, *soa_o, *soa_i, out[0], out[1], out[2],
                                                             out[3], False), args.repeat)
-            emit(figure="eval", level="kernel", lobes=name, threads=threads, n=n, mevals_per_s=n / t / 1e6)
+            emit(figure="eval", level="kernel_per_point_loop", lobes=name, threads=threads, n=n,
+                 mevals_per_s=n / t / 1e6)
             t = median_time(lambda: us.eval_bsdf(lobes, wo, wi), args.repeat)
             emit(figure="eval", level="api", lobes=name, threads=threads, n=n, mevals_per_s=n / t / 1e6)
             t = median_time(lambda: kernels.sample_points(*args_k, *soa_o, *soa_u, *samp), args.repeat)
             emit(figure="sample", level="kernel", lobes=name, threads=threads, n=n, msamples_per_s=n / t / 1e6)
             t = median_time(lambda: us.sample_bsdf(lobes, wo, u), args.repeat)
             emit(figure="sample", level="api", lobes=name, threads=threads, n=n, msamples_per_s=n / t / 1e6)
-    t = median_time(lambda: numpy_eval(params, wo, wi), max(3, args.repeat // 2))
-    emit(figure="numpy_eval_peer", n=n, mevals_per_s=n / t / 1e6)
-    bench_mitsuba(n, wo, wi, args.repeat)
+    if not args.mitsuba_child:
+        t = median_time(lambda: numpy_eval(params, wo, wi), max(3, args.repeat // 2))
+        emit(figure="numpy_eval_peer", n=n, mevals_per_s=n / t / 1e6)
+    if args.mitsuba_child:
+        bench_mitsuba(n, wo, wi, args.repeat)
+        return
+    import subprocess
+    proc = subprocess.run([sys.executable, os.path.abspath(__file__), "--n", str(n), "--repeat", str(args.repeat),
+                           "--mitsuba-child"], capture_output=True, text=True)
+    lines = [l for l in proc.stdout.splitlines() if l.startswith("{") and "mitsuba" in l]
+    if lines:
+        print(lines[-1], flush=True)
+    else:
+        tail = (proc.stderr.strip().splitlines() or ["no output"])[-1][:200]
+        emit(figure="mitsuba_principled_eval", available=False, reason=f"peer crashed (exit {proc.returncode}): {tail}")
 
 
 if __name__ == "__main__":
