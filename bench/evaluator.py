@@ -6,7 +6,10 @@ Figures (N = 10⁶ directions, float32, medians of repeated runs):
   material) and for a lobe set per point (textured);
 - the same lobes written in plain numpy, measured in the same run (peer);
 - Mitsuba 3's ``principled`` BSDF eval on the same number of directions, when
-  ``mitsuba`` is importable (peer).
+  ``mitsuba`` is importable (peer; its ``llvm_ad_rgb`` variant needs a recent
+  libLLVM: ``apt-get install libllvm19``, found automatically or through
+  ``DRJIT_LIBLLVM_PATH``). It runs in a subprocess, so a crash of drjit's
+  backend is reported as a line, not fatal.
 
 Run: ``python bench/evaluator.py [--n 1000000] [--repeat 7]``.
 """
@@ -18,27 +21,18 @@ import json
 import math
 import os
 import sys
-import time
 
 import numba
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import usdsmits as us  # noqa: E402
+from _timing import median_time  # noqa: E402
 from usdsmits.model import kernels  # noqa: E402
 
 MATERIAL = dict(color=(0.95, 0.64, 0.54), roughness=0.3, metallic=0.7)
-
-
-def median_time(fn, repeat):
-    fn()
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times))
 
 
 def emit(**record):
@@ -169,9 +163,16 @@ def main(argv=None):
     if args.mitsuba_child:
         bench_mitsuba(n, wo, wi, args.repeat)
         return
+    import glob
     import subprocess
+    env = dict(os.environ)
+    if "DRJIT_LIBLLVM_PATH" not in env:
+        # drjit's LLVM backend wants a recent libLLVM (Debian: apt-get install libllvm19)
+        found = sorted(glob.glob("/usr/lib/*/libLLVM.so.19*") + glob.glob("/usr/lib/*/libLLVM-19*.so*"))
+        if found:
+            env["DRJIT_LIBLLVM_PATH"] = found[0]
     proc = subprocess.run([sys.executable, os.path.abspath(__file__), "--n", str(n), "--repeat", str(args.repeat),
-                           "--mitsuba-child"], capture_output=True, text=True)
+                           "--mitsuba-child"], capture_output=True, text=True, env=env)
     lines = [l for l in proc.stdout.splitlines() if l.startswith("{") and "mitsuba" in l]
     if lines:
         print(lines[-1], flush=True)

@@ -12,31 +12,6 @@ SUB = 8
 REFINE = 48
 
 
-def _bin_masses(lobes, wo, singular, n_theta=N_THETA, n_phi=N_PHI):
-    """∫pdf over each equal-area sphere bin (uniform in cos θ and φ, midpoint sub-grid).
-
-    Bins near ``singular`` (where half-vector sampling has its integrable 1/δ
-    peak) get a much finer sub-grid.
-    """
-    cz = -1 + 2 * (np.arange(n_theta * SUB) + 0.5) / (n_theta * SUB)
-    ph = 2 * np.pi * (np.arange(n_phi * SUB) + 0.5) / (n_phi * SUB)
-    C, P = np.meshgrid(cz, ph, indexing="ij")
-    S = np.sqrt(1 - C * C)
-    W = np.stack([S * np.cos(P), S * np.sin(P), C], -1).reshape(-1, 3)
-    pdf = us.pdf_bsdf(lobes, np.broadcast_to(wo, W.shape), W).astype(np.float64)
-    cell = (2.0 / (n_theta * SUB)) * (2 * np.pi / (n_phi * SUB))
-    masses = (pdf.reshape(n_theta, SUB, n_phi, SUB).sum(axis=(1, 3))) * cell
-    for sx, sy, sz in singular:
-        it = min(int((sz + 1) / 2 * n_theta), n_theta - 1)
-        ip = int((np.arctan2(sy, sx) % (2 * np.pi)) / (2 * np.pi) * n_phi) % n_phi
-        for dt in (-1, 0, 1):
-            for dp in (-1, 0, 1):
-                a, b = it + dt, (ip + dp) % n_phi
-                if 0 <= a < n_theta:
-                    masses[a, b] = _refined_mass(lobes, wo, a, b, n_theta, n_phi)
-    return masses
-
-
 def _refined_mass(lobes, wo, a, b, n_theta, n_phi):
     z0 = -1 + 2 * a / n_theta
     p0 = 2 * np.pi * b / n_phi
