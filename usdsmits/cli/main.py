@@ -6,6 +6,8 @@ input could not be used (bad arguments, unreadable or invalid input).
 Verbs available now:
   demo    render the example materials to a contact sheet (PNG + EXR)
   env     print the shell lines that make usdview and other pxr processes load the plugin
+  inspect list the Smits materials of a USD file (layers, inputs, collapsed lobe energies)
+  validate  UsdValidation plus the usdsmits checks (exit 1 when errors are found)
 """
 
 from __future__ import annotations
@@ -74,6 +76,9 @@ def build_parser():
                          description="Print PXR_PLUGINPATH_NAME and PYTHONPATH lines for a shell "
                                      "(eval \"$(usdsmits env)\" before starting usdview).")
     env.set_defaults(run=_env)
+    from usdsmits.cli.inspect_validate import add_parsers
+
+    add_parsers(sub)
     return ap
 
 

@@ -556,100 +556,168 @@ def albedo_points(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, wox
 #
 # Scalar lobe code is latency bound (a chain of square roots, divisions and
 # exps per lobe). The chunked kernel walks lobes outside and a chunk of points
-# inside, so each inner loop is straight-line arithmetic over separate x/y/z
-# arrays that LLVM vectorizes. ``stride`` is 0 when one lobe set is shared by
-# the batch (its fields become loop invariants) and 1 when every point has its
-# own; ``numba.literally`` compiles one version of each.
+# inside, so each inner loop is straight-line arithmetic over separate 1-D
+# x/y/z arrays that LLVM vectorizes. What stops vectorization here, found the
+# hard way: loops over ``range(lo, hi)`` (numba must allow negative-index
+# wraparound), 2-D field loads ``F[row, i*stride]`` (no alias analysis), and
+# table lookups (this LLVM emits no gathers for this CPU). So chunks are
+# sliced into 1-D views iterated with ``range(m)``, lobe parameters are
+# scalars (shared lobe set) or 1-D rows (per point), and the normalization
+# lookups run in a short scalar pass of their own before the vectorized pass.
 
-CHUNK = 512
+CHUNK = 1024
+
+
+def _at(x, k):  # pragma: no cover - replaced by the overload below inside jitted code
+    return x[k] if isinstance(x, np.ndarray) else x
+
+
+@numba.extending.overload(_at, inline="always")
+def _at_overload(x, k):
+    if isinstance(x, numba.types.Array):
+        return lambda x, k: x[k]
+    return lambda x, k: x
 
 
 @numba.njit(**_jit)
-def _diffuse_chunk(F, row, fr, stride, sgn, lo, hi, face_same, face_on, wox, woy, woz, wix, wiy, wiz,
-                   out_r, out_g, out_b, sel_tot, pdf_acc, want_pdf):
-    for i in range(lo, hi):
-        j = i * stride
-        q = i - lo
-        nx = sgn * F[fr, j]
-        ny = sgn * F[fr + 1, j]
-        nz = sgn * F[fr + 2, j]
-        mo = nx * wox[i] + ny * woy[i] + nz * woz[i]
-        mi = nx * wix[i] + ny * wiy[i] + nz * wiz[i]
+def _diffuse_vec(csr, csg, csb, cmr, cmg, cmb, nx, ny, nz, face_same, wox, woy, woz, wix, wiy, wiz,
+                 out_r, out_g, out_b):
+    for k in range(face_same.size):
+        nxk = _at(nx, k)
+        nyk = _at(ny, k)
+        nzk = _at(nz, k)
+        mo = nxk * wox[k] + nyk * woy[k] + nzk * woz[k]
+        mi = nxk * wix[k] + nyk * wiy[k] + nzk * wiz[k]
         ok = (mo > 0.0) & (mi > 0.0)
-        go = 1.0 - pow5(1.0 - mo)
-        gi = 1.0 - pow5(1.0 - mi)
-        k = mi * INV_PI
-        w = face_same[q] if ok else 0.0
-        gg = go * gi
-        out_r[i] += w * (F[row, j] * gg + F[row + 3, j]) * k
-        out_g[i] += w * (F[row + 1, j] * gg + F[row + 4, j]) * k
-        out_b[i] += w * (F[row + 2, j] * gg + F[row + 5, j]) * k
-        if want_pdf:
-            cs = (F[row, j] + F[row + 1, j] + F[row + 2, j]) * (1.0 / 3.0)
-            cm = (F[row + 3, j] + F[row + 4, j] + F[row + 5, j]) * (1.0 / 3.0)
-            sel = max(cs * go * DIFFUSE_AVERAGE + cm, 0.0) if mo > 0.0 else 0.0
-            sel *= face_on[q]
-            sel_tot[q] += sel
-            pdf_acc[q] += sel * (k if mi > 0.0 else 0.0)
+        gg = (1.0 - pow5(1.0 - mo)) * (1.0 - pow5(1.0 - mi))
+        w = face_same[k] * mi * INV_PI if ok else 0.0
+        out_r[k] += w * (_at(csr, k) * gg + _at(cmr, k))
+        out_g[k] += w * (_at(csg, k) * gg + _at(cmg, k))
+        out_b[k] += w * (_at(csb, k) * gg + _at(cmb, k))
 
 
 @numba.njit(**_jit)
-def _highlight_iso_chunk(F, row, fr, stride, sgn, lo, hi, face_same, face_on, norm_tab,
-                         wox, woy, woz, wix, wiy, wiz, out_r, out_g, out_b, sel_tot, pdf_acc, want_pdf):
-    """Isotropic reflected highlight, branch free."""
-    for i in range(lo, hi):
-        j = i * stride
-        q = i - lo
-        nx = sgn * F[fr, j]
-        ny = sgn * F[fr + 1, j]
-        nz = sgn * F[fr + 2, j]
-        p = F[row + L.F_P_T, j]
-        coord = F[row + L.F_TABLE, j]
-        d4 = p * (0.25 * INV_PI) / (1.0 - exp_neg(-p))
-        ox = wox[i]
-        oy = woy[i]
-        oz = woz[i]
-        ix = wix[i]
-        iy = wiy[i]
-        iz = wiz[i]
-        mo = nx * ox + ny * oy + nz * oz
-        mi = nx * ix + ny * iy + nz * iz
+def _diffuse_pdf_vec(csr, csg, csb, cmr, cmg, cmb, nx, ny, nz, face_on, wox, woy, woz, wix, wiy, wiz,
+                     sel_tot, pdf_acc):
+    for k in range(face_on.size):
+        nxk = _at(nx, k)
+        nyk = _at(ny, k)
+        nzk = _at(nz, k)
+        mo = nxk * wox[k] + nyk * woy[k] + nzk * woz[k]
+        mi = nxk * wix[k] + nyk * wiy[k] + nzk * wiz[k]
+        cs = (_at(csr, k) + _at(csg, k) + _at(csb, k)) * (1.0 / 3.0)
+        cm = (_at(cmr, k) + _at(cmg, k) + _at(cmb, k)) * (1.0 / 3.0)
+        sel = max(cs * (1.0 - pow5(1.0 - mo)) * DIFFUSE_AVERAGE + cm, 0.0) * face_on[k] if mo > 0.0 else 0.0
+        sel_tot[k] += sel
+        pdf_acc[k] += sel * mi * INV_PI if mi > 0.0 else 0.0
+
+
+@numba.njit(**_jit)
+def _norm_pass_row(row, nx, ny, nz, wox, woy, woz, wix, wiy, wiz, nn):
+    """N(μi)·N(μo) from one lobe's 1-D table row (shared lobe set): scalar, short."""
+    m = row.size - 1
+    for k in range(nn.size):
+        mo = min(max(nx * wox[k] + ny * woy[k] + nz * woz[k], 0.0), 1.0)
+        mi = min(max(nx * wix[k] + ny * wiy[k] + nz * wiz[k], 0.0), 1.0)
+        xo = math.sqrt(mo) * m
+        xi = math.sqrt(mi) * m
+        io = min(int(xo), m - 1)
+        ii = min(int(xi), m - 1)
+        fo = xo - io
+        fi = xi - ii
+        nn[k] = (row[ii] + (row[ii + 1] - row[ii]) * fi) * (row[io] + (row[io + 1] - row[io]) * fo)
+
+
+@numba.njit(**_jit)
+def _norm_pass_points(tab, coord, nx, ny, nz, wox, woy, woz, wix, wiy, wiz, nn):
+    """N(μi)·N(μo) with a table coordinate per point (per-point lobe sets)."""
+    for k in range(nn.size):
+        mo = nx[k] * wox[k] + ny[k] * woy[k] + nz[k] * woz[k]
+        mi = nx[k] * wix[k] + ny[k] * wiy[k] + nz[k] * wiz[k]
+        nn[k] = table_lookup(tab, coord[k], mi) * table_lookup(tab, coord[k], mo)
+
+
+@numba.njit(**_jit)
+def _highlight_vec(cpr, cpg, cpb, car, cag, cab, p, nx, ny, nz, nn, face_same, wox, woy, woz, wix, wiy, wiz,
+                   out_r, out_g, out_b):
+    """Isotropic reflected highlight, branch free (N from the pass before)."""
+    for k in range(nn.size):
+        pk = _at(p, k)
+        nxk = _at(nx, k)
+        nyk = _at(ny, k)
+        nzk = _at(nz, k)
+        d4 = pk * (0.25 * INV_PI) / (1.0 - exp_neg(-pk))
+        ox = wox[k]
+        oy = woy[k]
+        oz = woz[k]
+        ix = wix[k]
+        iy = wiy[k]
+        iz = wiz[k]
+        mo = nxk * ox + nyk * oy + nzk * oz
+        mi = nxk * ix + nyk * iy + nzk * iz
         hx = ox + ix
         hy = oy + iy
         hz = oz + iz
         inv = 1.0 / math.sqrt(max(hx * hx + hy * hy + hz * hz, 1e-30))
-        hn = (hx * nx + hy * ny + hz * nz) * inv
+        hn = (hx * nxk + hy * nyk + hz * nzk) * inv
         hwo = (hx * ox + hy * oy + hz * oz) * inv
-        d = d4 * exp_neg(-p * max(1.0 - hn * hn, 0.0))
+        d = d4 * exp_neg(-pk * max(1.0 - hn * hn, 0.0))
         ok = (mo > 0.0) & (mi > 0.0)
-        nn = table_lookup(norm_tab, coord, mi) * table_lookup(norm_tab, coord, mo)
-        lobe = d / max(mi + mo - mi * mo, 1e-30) * nn * mi
-        lobe = lobe * face_same[q] if ok else 0.0
+        lobe = d / max(mi + mo - mi * mo, 1e-30) * nn[k] * mi
+        lobe = lobe * face_same[k] if ok else 0.0
         f5 = pow5(max(0.0, 1.0 - hwo))
-        out_r[i] += lobe * (F[row, j] + (F[row + 3, j] - F[row, j]) * f5)
-        out_g[i] += lobe * (F[row + 1, j] + (F[row + 4, j] - F[row + 1, j]) * f5)
-        out_b[i] += lobe * (F[row + 2, j] + (F[row + 5, j] - F[row + 2, j]) * f5)
-        if want_pdf:
-            f5o = pow5(max(0.0, 1.0 - mo))
-            sel = ((F[row, j] + F[row + 1, j] + F[row + 2, j]) * (1.0 - f5o)
-                   + (F[row + 3, j] + F[row + 4, j] + F[row + 5, j]) * f5o) * (1.0 / 3.0)
-            sel = max(sel, 0.0) * face_on[q] if mo > 0.0 else 0.0
-            # direct half vector, and the fold of the below-horizon samples
-            direct = d * hn / max(hwo, 1e-12)
-            fx = ix - 2.0 * mi * nx
-            fy = iy - 2.0 * mi * ny
-            fz = iz - 2.0 * mi * nz
-            gx = ox + fx
-            gy = oy + fy
-            gz = oz + fz
-            ginv = 1.0 / math.sqrt(max(gx * gx + gy * gy + gz * gz, 1e-30))
-            gn = abs(gx * nx + gy * ny + gz * nz) * ginv
-            gwo = abs(gx * ox + gy * oy + gz * oz) * ginv
-            folded = d4 * exp_neg(-p * max(1.0 - gn * gn, 0.0)) * gn / max(gwo, 1e-12)
-            folded = folded if gwo > 1e-12 else 0.0
-            lpdf = direct + folded if mi > 0.0 else 0.0
-            sel_tot[q] += sel
-            pdf_acc[q] += sel * lpdf
+        pr = _at(cpr, k)
+        pg = _at(cpg, k)
+        pb = _at(cpb, k)
+        out_r[k] += lobe * (pr + (_at(car, k) - pr) * f5)
+        out_g[k] += lobe * (pg + (_at(cag, k) - pg) * f5)
+        out_b[k] += lobe * (pb + (_at(cab, k) - pb) * f5)
+
+
+@numba.njit(**_jit)
+def _highlight_pdf_vec(cpr, cpg, cpb, car, cag, cab, p, nx, ny, nz, face_on, wox, woy, woz, wix, wiy, wiz,
+                       sel_tot, pdf_acc):
+    """Selection weight and sampling pdf of an isotropic highlight (half vector + fold)."""
+    for k in range(face_on.size):
+        pk = _at(p, k)
+        nxk = _at(nx, k)
+        nyk = _at(ny, k)
+        nzk = _at(nz, k)
+        d4 = pk * (0.25 * INV_PI) / (1.0 - exp_neg(-pk))
+        ox = wox[k]
+        oy = woy[k]
+        oz = woz[k]
+        ix = wix[k]
+        iy = wiy[k]
+        iz = wiz[k]
+        mo = nxk * ox + nyk * oy + nzk * oz
+        mi = nxk * ix + nyk * iy + nzk * iz
+        hx = ox + ix
+        hy = oy + iy
+        hz = oz + iz
+        inv = 1.0 / math.sqrt(max(hx * hx + hy * hy + hz * hz, 1e-30))
+        hn = abs(hx * nxk + hy * nyk + hz * nzk) * inv
+        hwo = abs(hx * ox + hy * oy + hz * oz) * inv
+        direct = d4 * exp_neg(-pk * max(1.0 - hn * hn, 0.0)) * hn / max(hwo, 1e-12)
+        direct = direct if hwo > 1e-12 else 0.0
+        fx = ix - 2.0 * mi * nxk
+        fy = iy - 2.0 * mi * nyk
+        fz = iz - 2.0 * mi * nzk
+        gx = ox + fx
+        gy = oy + fy
+        gz = oz + fz
+        ginv = 1.0 / math.sqrt(max(gx * gx + gy * gy + gz * gz, 1e-30))
+        gn = abs(gx * nxk + gy * nyk + gz * nzk) * ginv
+        gwo = abs(gx * ox + gy * oy + gz * oz) * ginv
+        folded = d4 * exp_neg(-pk * max(1.0 - gn * gn, 0.0)) * gn / max(gwo, 1e-12)
+        folded = folded if gwo > 1e-12 else 0.0
+        lpdf = direct + folded if mi > 0.0 else 0.0
+        f5o = pow5(max(0.0, 1.0 - mo))
+        sel = ((_at(cpr, k) + _at(cpg, k) + _at(cpb, k)) * (1.0 - f5o)
+               + (_at(car, k) + _at(cag, k) + _at(cab, k)) * f5o) * (1.0 / 3.0)
+        sel = max(sel, 0.0) * face_on[k] if mo > 0.0 else 0.0
+        sel_tot[k] += sel
+        pdf_acc[k] += sel * lpdf
 
 
 @numba.njit(**_jit)
@@ -661,10 +729,11 @@ def _generic_chunk(kind, F, row, fr, stride, sgn, lo, hi, same, face_on, norm_ta
         if face_on[q] == 0.0:
             continue
         r, g, b, sel, lpdf = slot_value_pdf(kind, F, row, fr, i * stride, sgn, same[q] > 0.0, norm_tab,
-                                            fresnel_tab, aniso_tab, wox[i], woy[i], woz[i], wix[i], wiy[i], wiz[i], want_pdf)
-        out_r[i] += r
-        out_g[i] += g
-        out_b[i] += b
+                                            fresnel_tab, aniso_tab, wox[i], woy[i], woz[i], wix[i], wiy[i], wiz[i],
+                                            want_pdf)
+        out_r[i - lo] += r
+        out_g[i - lo] += g
+        out_b[i - lo] += b
         sel_tot[q] += sel
         pdf_acc[q] += sel * lpdf
 
@@ -679,65 +748,129 @@ def _isotropic(F, row, stride, n):
     return True
 
 
+@numba.njit(**_jit)
+def _slot_chunk(kind, iso, F, row, fr, stride, sgn, lo, hi, same, on, face_same, norm_tab, fresnel_tab, aniso_tab,
+                rows1d, s, wox, woy, woz, wix, wiy, wiz, a, b, c, d, e, f, o_r, o_g, o_b, sel_tot, pdf_acc, nn,
+                want_pdf):
+    """One slot over one chunk: vectorized for diffuse and isotropic highlights."""
+    if kind == L.KIND_DIFFUSE or (kind == L.KIND_HIGHLIGHT and iso):
+        if stride == 0:
+            c0 = F[row, 0]
+            c1 = F[row + 1, 0]
+            c2 = F[row + 2, 0]
+            c3 = F[row + 3, 0]
+            c4 = F[row + 4, 0]
+            c5 = F[row + 5, 0]
+            nx = sgn * F[fr, 0]
+            ny = sgn * F[fr + 1, 0]
+            nz = sgn * F[fr + 2, 0]
+            if kind == L.KIND_DIFFUSE:
+                _diffuse_vec(c0, c1, c2, c3, c4, c5, nx, ny, nz, face_same, a, b, c, d, e, f, o_r, o_g, o_b)
+                if want_pdf:
+                    _diffuse_pdf_vec(c0, c1, c2, c3, c4, c5, nx, ny, nz, on, a, b, c, d, e, f, sel_tot, pdf_acc)
+            else:
+                p = F[row + L.F_P_T, 0]
+                _norm_pass_row(rows1d[s], nx, ny, nz, a, b, c, d, e, f, nn)
+                _highlight_vec(c0, c1, c2, c3, c4, c5, p, nx, ny, nz, nn, face_same, a, b, c, d, e, f, o_r, o_g, o_b)
+                if want_pdf:
+                    _highlight_pdf_vec(c0, c1, c2, c3, c4, c5, p, nx, ny, nz, on, a, b, c, d, e, f, sel_tot, pdf_acc)
+        else:
+            c0 = F[row, lo:hi]
+            c1 = F[row + 1, lo:hi]
+            c2 = F[row + 2, lo:hi]
+            c3 = F[row + 3, lo:hi]
+            c4 = F[row + 4, lo:hi]
+            c5 = F[row + 5, lo:hi]
+            m = hi - lo
+            nx = np.empty(m, dtype=F.dtype)
+            ny = np.empty(m, dtype=F.dtype)
+            nz = np.empty(m, dtype=F.dtype)
+            for k in range(m):
+                nx[k] = sgn * F[fr, lo + k]
+                ny[k] = sgn * F[fr + 1, lo + k]
+                nz[k] = sgn * F[fr + 2, lo + k]
+            if kind == L.KIND_DIFFUSE:
+                _diffuse_vec(c0, c1, c2, c3, c4, c5, nx, ny, nz, face_same, a, b, c, d, e, f, o_r, o_g, o_b)
+                if want_pdf:
+                    _diffuse_pdf_vec(c0, c1, c2, c3, c4, c5, nx, ny, nz, on, a, b, c, d, e, f, sel_tot, pdf_acc)
+            else:
+                p = F[row + L.F_P_T, lo:hi]
+                _norm_pass_points(norm_tab, F[row + L.F_TABLE, lo:hi], nx, ny, nz, a, b, c, d, e, f, nn)
+                _highlight_vec(c0, c1, c2, c3, c4, c5, p, nx, ny, nz, nn, face_same, a, b, c, d, e, f, o_r, o_g, o_b)
+                if want_pdf:
+                    _highlight_pdf_vec(c0, c1, c2, c3, c4, c5, p, nx, ny, nz, on, a, b, c, d, e, f, sel_tot, pdf_acc)
+    else:
+        _generic_chunk(kind, F, row, fr, stride, sgn, lo, hi, same, on, norm_tab, fresnel_tab, aniso_tab,
+                       wox, woy, woz, wix, wiy, wiz, o_r, o_g, o_b, sel_tot, pdf_acc, want_pdf)
+
+
 @numba.njit(parallel=True, **_jit)
 def _eval_pdf_chunked(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, wox, woy, woz, wix, wiy, wiz,
                       out_r, out_g, out_b, out_pdf, want_pdf, stride):
-    numba.literally(stride)
     n = wox.size
     n_chunks = (n + CHUNK - 1) // CHUNK
     iso = np.zeros(L.N_SLOTS, dtype=np.bool_)
+    n_x = norm_tab.shape[1]
+    rows1d = np.zeros((L.N_SLOTS, n_x), dtype=F.dtype)
     for s in range(L.N_SLOTS):
         if slot_row[s] >= 0 and _SLOT_KIND[s % L.SLOTS_PER_FACE] == L.KIND_HIGHLIGHT:
             iso[s] = _isotropic(F, slot_row[s], stride, n)
-    for c in numba.prange(n_chunks):
-        lo = c * CHUNK
+            if stride == 0:
+                # the shared lobe's row of the table, interpolated in log p once
+                for ix in range(n_x):
+                    coord = F[slot_row[s] + L.F_TABLE, 0]
+                    mu = (ix / (n_x - 1)) ** 2
+                    rows1d[s, ix] = table_lookup(norm_tab, coord, mu)
+    for ci in numba.prange(n_chunks):
+        lo = ci * CHUNK
         hi = min(n, lo + CHUNK)
         m = hi - lo
+        a = wox[lo:hi]
+        b = woy[lo:hi]
+        c = woz[lo:hi]
+        d = wix[lo:hi]
+        e = wiy[lo:hi]
+        f = wiz[lo:hi]
+        o_r = out_r[lo:hi]
+        o_g = out_g[lo:hi]
+        o_b = out_b[lo:hi]
         front = np.empty(m, dtype=F.dtype)
         same = np.empty(m, dtype=F.dtype)
         sel_tot = np.zeros(m, dtype=F.dtype)
         pdf_acc = np.zeros(m, dtype=F.dtype)
+        nn = np.empty(m, dtype=F.dtype)
+        on = np.empty(m, dtype=F.dtype)
+        face_same = np.empty(m, dtype=F.dtype)
         n_front = 0
-        for i in range(lo, hi):
-            j = i * stride
-            fo = F[0, j] * wox[i] + F[1, j] * woy[i] + F[2, j] * woz[i]
-            fi = F[0, j] * wix[i] + F[1, j] * wiy[i] + F[2, j] * wiz[i]
-            front[i - lo] = 1.0 if fo >= 0.0 else 0.0
-            same[i - lo] = 1.0 if (fo >= 0.0) == (fi >= 0.0) else 0.0
+        for k in range(m):
+            j = (lo + k) * stride
+            fo = F[0, j] * a[k] + F[1, j] * b[k] + F[2, j] * c[k]
+            fi = F[0, j] * d[k] + F[1, j] * e[k] + F[2, j] * f[k]
+            front[k] = 1.0 if fo >= 0.0 else 0.0
+            same[k] = 1.0 if (fo >= 0.0) == (fi >= 0.0) else 0.0
             n_front += 1 if fo >= 0.0 else 0
-            out_r[i] = 0.0
-            out_g[i] = 0.0
-            out_b[i] = 0.0
+            o_r[k] = 0.0
+            o_g[k] = 0.0
+            o_b[k] = 0.0
         for face in range(2):
             if (face == 0 and n_front == 0) or (face == 1 and n_front == m):
                 continue
             sgn = 1.0 if face == 0 else -1.0
-            on = np.empty(m, dtype=F.dtype)
-            face_same = np.empty(m, dtype=F.dtype)
-            for q in range(m):
-                on[q] = front[q] if face == 0 else 1.0 - front[q]
-                face_same[q] = on[q] * same[q]
-            for k in range(L.SLOTS_PER_FACE):
-                s = face * L.SLOTS_PER_FACE + k
+            for k in range(m):
+                on[k] = front[k] if face == 0 else 1.0 - front[k]
+                face_same[k] = on[k] * same[k]
+            for slot in range(L.SLOTS_PER_FACE):
+                s = face * L.SLOTS_PER_FACE + slot
                 row = slot_row[s]
                 if row < 0:
                     continue
-                fr = slot_frame[s]
-                kind = _SLOT_KIND[k]
-                if kind == L.KIND_DIFFUSE:
-                    _diffuse_chunk(F, row, fr, stride, sgn, lo, hi, face_same, on, wox, woy, woz, wix, wiy, wiz,
-                                   out_r, out_g, out_b, sel_tot, pdf_acc, want_pdf)
-                elif kind == L.KIND_HIGHLIGHT and iso[s]:
-                    _highlight_iso_chunk(F, row, fr, stride, sgn, lo, hi, face_same, on, norm_tab,
-                                         wox, woy, woz, wix, wiy, wiz, out_r, out_g, out_b, sel_tot, pdf_acc,
-                                         want_pdf)
-                else:
-                    _generic_chunk(kind, F, row, fr, stride, sgn, lo, hi, same, on, norm_tab, fresnel_tab, aniso_tab,
-                                   wox, woy, woz, wix, wiy, wiz, out_r, out_g, out_b, sel_tot, pdf_acc, want_pdf)
+                _slot_chunk(_SLOT_KIND[slot], iso[s], F, row, slot_frame[s], stride, sgn, lo, hi, same, on,
+                            face_same, norm_tab, fresnel_tab, aniso_tab, rows1d, s, wox, woy, woz, wix, wiy, wiz,
+                            a, b, c, d, e, f, o_r, o_g, o_b, sel_tot, pdf_acc, nn, want_pdf)
         if want_pdf:
-            for i in range(lo, hi):
-                t = sel_tot[i - lo]
-                out_pdf[i] = pdf_acc[i - lo] / t if t > 0.0 else 0.0
+            for k in range(m):
+                t = sel_tot[k]
+                out_pdf[lo + k] = pdf_acc[k] / t if t > 0.0 else 0.0
 
 
 def eval_pdf_chunked(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, wox, woy, woz, wix, wiy, wiz,
