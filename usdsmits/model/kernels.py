@@ -421,34 +421,33 @@ def eval_pdf_point(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, j,
 
 
 @numba.njit(**_jit)
-def sample_point(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, j, wox, woy, woz, u0, u1, u2):
-    """One sample: (wi, weight rgb, pdf, lobe id)."""
+def _selection(F, slot_row, slot_frame, fresnel_tab, j, base, k, sgn, wox, woy, woz):
+    row = slot_row[base + k]
+    if row < 0:
+        return 0.0
+    fr = slot_frame[base + k]
+    mo = sgn * (F[fr, j] * wox + F[fr + 1, j] * woy + F[fr + 2, j] * woz)
+    sr, sg, sb = _lobe_weight(_SLOT_KIND[k], F, row, j, mo, F[row + L.F_TABLE, j], fresnel_tab)
+    return max((sr + sg + sb) * (1.0 / 3.0), 0.0)
+
+
+@numba.njit(**_jit)
+def sample_direction(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, j, wox, woy, woz, u0, u1, u2):
+    """Choose a lobe with probability ∝ its weight at μo and sample wi from it: (wi, slot id or −1)."""
     fo = F[0, j] * wox + F[1, j] * woy + F[2, j] * woz
     sgn = 1.0 if fo >= 0.0 else -1.0
     base = 0 if fo >= 0.0 else L.SLOTS_PER_FACE
+    # two passes over the slots (total, then the pick) rather than a per-point array
     total = 0.0
     for k in range(L.SLOTS_PER_FACE):
-        row = slot_row[base + k]
-        if row < 0:
-            continue
-        fr = slot_frame[base + k]
-        mo = sgn * (F[fr, j] * wox + F[fr + 1, j] * woy + F[fr + 2, j] * woz)
-        sr, sg, sb = _lobe_weight(_SLOT_KIND[k], F, row, j, mo, F[row + L.F_TABLE, j], fresnel_tab)
-        total += max((sr + sg + sb) * (1.0 / 3.0), 0.0)
+        total += _selection(F, slot_row, slot_frame, fresnel_tab, j, base, k, sgn, wox, woy, woz)
     if total <= 0.0:
-        return 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, -1
+        return 0.0, 0.0, 1.0, -1
     target = u0 * total
     chosen = -1
     acc = 0.0
-    sel = 0.0
     for k in range(L.SLOTS_PER_FACE):
-        row = slot_row[base + k]
-        if row < 0:
-            continue
-        fr = slot_frame[base + k]
-        mo = sgn * (F[fr, j] * wox + F[fr + 1, j] * woy + F[fr + 2, j] * woz)
-        sr, sg, sb = _lobe_weight(_SLOT_KIND[k], F, row, j, mo, F[row + L.F_TABLE, j], fresnel_tab)
-        sel = max((sr + sg + sb) * (1.0 / 3.0), 0.0)
+        sel = _selection(F, slot_row, slot_frame, fresnel_tab, j, base, k, sgn, wox, woy, woz)
         if sel > 0.0:
             chosen = k
             if target < acc + sel:
@@ -472,15 +471,56 @@ def sample_point(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, j, w
         wx, wy, wz = sample_transmit(F[row + L.F_P_T, j], F[row + L.F_ETA, j], nx, ny, nz,
                                      wox, woy, woz, u1, u2)
     inv = 1.0 / math.sqrt(wx * wx + wy * wy + wz * wz)
-    wx *= inv
-    wy *= inv
-    wz *= inv
+    return wx * inv, wy * inv, wz * inv, base + k
+
+
+@numba.njit(**_jit)
+def sample_point(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, j, wox, woy, woz, u0, u1, u2):
+    """One sample: (wi, weight rgb, pdf, lobe id); the scalar path used by :func:`albedo_points`."""
+    wx, wy, wz, lobe = sample_direction(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, j,
+                                        wox, woy, woz, u0, u1, u2)
+    if lobe < 0:
+        return 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, -1
     vr, vg, vb, pdf = eval_pdf_point(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, j,
                                      wox, woy, woz, wx, wy, wz)
     if pdf <= 0.0:
-        return wx, wy, wz, 0.0, 0.0, 0.0, 0.0, base + k
+        return wx, wy, wz, 0.0, 0.0, 0.0, 0.0, lobe
     inv_pdf = 1.0 / pdf
-    return wx, wy, wz, vr * inv_pdf, vg * inv_pdf, vb * inv_pdf, pdf, base + k
+    return wx, wy, wz, vr * inv_pdf, vg * inv_pdf, vb * inv_pdf, pdf, lobe
+
+
+@numba.njit(parallel=True, **_jit)
+def sample_directions(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, wox, woy, woz, u0, u1, u2,
+                      wix, wiy, wiz, lobe):
+    n = wox.size
+    stride = 1 if F.shape[1] > 1 else 0
+    for i in numba.prange(n):
+        wix[i], wiy[i], wiz[i], lobe[i] = sample_direction(
+            F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, i * stride, wox[i], woy[i], woz[i],
+            u0[i], u1[i], u2[i])
+
+
+@numba.njit(parallel=True, **_jit)
+def _weights(w_r, w_g, w_b, pdf, lobe):
+    for i in numba.prange(pdf.size):
+        ok = pdf[i] > 0.0 and lobe[i] >= 0
+        inv = 1.0 / pdf[i] if ok else 0.0
+        w_r[i] *= inv
+        w_g[i] *= inv
+        w_b[i] *= inv
+        if not ok:
+            pdf[i] = 0.0
+
+
+def sample_points(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, wox, woy, woz, u0, u1, u2,
+                  wix, wiy, wiz, w_r, w_g, w_b, pdf, lobe):
+    """Sample N directions (scalar per point), then f and pdf of all of them through the vectorized
+    :func:`eval_pdf_chunked`; weight = f·|cos|/pdf."""
+    sample_directions(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, wox, woy, woz, u0, u1, u2,
+                      wix, wiy, wiz, lobe)
+    eval_pdf_chunked(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, wox, woy, woz, wix, wiy, wiz,
+                     w_r, w_g, w_b, pdf, True)
+    _weights(w_r, w_g, w_b, pdf, lobe)
 
 
 @numba.njit(parallel=True, **_jit)
@@ -496,17 +536,6 @@ def eval_pdf_points(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab,
         out_b[i] = vb
         if want_pdf:
             out_pdf[i] = pdf
-
-
-@numba.njit(parallel=True, **_jit)
-def sample_points(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, wox, woy, woz, u0, u1, u2,
-                  wix, wiy, wiz, w_r, w_g, w_b, pdf, lobe):
-    n = wox.size
-    stride = 1 if F.shape[1] > 1 else 0
-    for i in numba.prange(n):
-        (wix[i], wiy[i], wiz[i], w_r[i], w_g[i], w_b[i], pdf[i], lobe[i]) = sample_point(
-            F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, i * stride,
-            wox[i], woy[i], woz[i], u0[i], u1[i], u2[i])
 
 
 @numba.njit(parallel=True, **_jit)
