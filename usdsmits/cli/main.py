@@ -22,10 +22,8 @@ __all__ = ["main"]
 
 
 def _demo(args):
-    import numpy as np
-
     from usdsmits.model.presets import PRESETS
-    from usdsmits.preview import contact_sheet, render_sphere, write_images
+    from usdsmits.preview import contact_sheet, render_graph_sphere, render_sphere, write_images
 
     os.makedirs(args.output, exist_ok=True)
     t0 = time.time()
@@ -34,21 +32,47 @@ def _demo(args):
     for name in names:
         images.append(render_sphere(PRESETS[name], size=args.size, spp=args.spp))
         print(f"rendered {name}", file=sys.stderr)
-    sheet = contact_sheet(images)
-    gap = 8
-    xs = [gap + k * (args.size + gap) + 4 for k in range(len(names))]
+    examples = _example_materials(args.examples)
+    columns = max(len(PRESETS), len(examples))
+    if examples:  # the USD examples on a row of their own
+        images += [None] * (columns - len(images))
+        names += [""] * (columns - len(names))
+    for name, graph in examples:
+        images.append(render_graph_sphere(graph, size=args.size, spp=args.spp))
+        names.append(f"{name} (USD)")
+        print(f"rendered {name} (USD)", file=sys.stderr)
+    sheet, spots = contact_sheet(images, columns=columns)
     png = os.path.join(args.output, "materials.png")
     exr = os.path.join(args.output, "materials.exr")
     try:
-        write_images(sheet, png, exr, labels=names, label_xs=xs)
+        write_images(sheet, png, exr, labels=names, label_spots=spots)
     except RuntimeError:
         write_images(sheet, png, exr)
-    summary = {"materials": names, "png": png, "exr": exr, "size": args.size, "spp": args.spp,
+    summary = {"materials": [n for n in names if n], "png": png, "exr": exr, "size": args.size, "spp": args.spp,
                "seconds": round(time.time() - t0, 2)}
-    with open(os.path.join(args.output, "summary.json"), "w") as fh:
+    tmp = os.path.join(args.output, "summary.json.tmp")
+    with open(tmp, "w") as fh:
         json.dump(summary, fh, indent=2)
+    os.replace(tmp, os.path.join(args.output, "summary.json"))
     print(f"wrote {png} and {exr}")
     return 0
+
+
+def _example_materials(folder):
+    """(name, MaterialGraph) of every Smits material in the .usda files of ``folder``."""
+    if not folder or not os.path.isdir(folder):
+        return []
+    from pxr import Usd
+
+    from usdsmits.usd.material import read_material, smits_materials
+
+    out = []
+    for fname in sorted(os.listdir(folder)):
+        if fname.endswith(".usda"):
+            stage = Usd.Stage.Open(os.path.join(folder, fname))
+            for prim in smits_materials(stage):
+                out.append((os.path.splitext(fname)[0].replace("_", " "), read_material(prim)))
+    return out
 
 
 def _env(args):
@@ -57,6 +81,12 @@ def _env(args):
     for line in env_lines():
         print(line)
     return 0
+
+
+def _default_examples():
+    here = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    path = os.path.join(here, "examples", "materials")
+    return path if os.path.isdir(path) else ""
 
 
 def build_parser():
@@ -71,6 +101,9 @@ def build_parser():
     demo.add_argument("-o", "--output", default="out", help="output folder (default: out)")
     demo.add_argument("--size", type=int, default=256, help="pixels per sphere (default: 256)")
     demo.add_argument("--spp", type=int, default=64, help="sky samples per pixel (default: 64)")
+    demo.add_argument("--examples", default=_default_examples(),
+                      help="folder of USD Smits materials to render as a second row (default: the repository's "
+                           "examples/materials when present)")
     demo.set_defaults(run=_demo)
     env = sub.add_parser("env", help="print the lines that make usdview load the usdsmits plugin",
                          description="Print PXR_PLUGINPATH_NAME and PYTHONPATH lines for a shell "

@@ -169,6 +169,3 @@ def evaluate_graph(graph: MaterialGraph, points: ShadingPoints, working_space: s
     except SmitsError as exc:
         raise SmitsError(f"{graph.file or '<graph>'}: <{graph.surface_path or graph.path}>: {exc}") from None
 
-
-MaterialGraph.evaluate = lambda self, points, working_space="lin_rec709", fast=None: evaluate_graph(
-    self, points, working_space, fast)

@@ -217,6 +217,12 @@ class MaterialGraph:
     def is_constant(self) -> bool:
         return not self.connections()
 
+    def evaluate(self, points, working_space="lin_rec709", fast=None):
+        """The :class:`usdsmits.Stack` at N shading points (:func:`usdsmits.usd.evaluate.evaluate_graph`)."""
+        from usdsmits.usd.evaluate import evaluate_graph
+
+        return evaluate_graph(self, points, working_space, fast)
+
     def to_stack(self):
         """A :class:`usdsmits.Stack` of the constant inputs (SmitsError naming the first connected input)."""
         from usdsmits.model.layering import Layer, Stack
