@@ -49,24 +49,6 @@ class Lobe:
     eta: np.ndarray | None = None  # (P,) transmitted highlights: relative index (1 = thin)
     fresnel_p: np.ndarray | None = None  # (P,) transmitted highlights: exponent of the B table
 
-    def energy(self, kind: int) -> np.ndarray:
-        """View-independent energy (luminance of the cosine-weighted average), (P,)."""
-        if kind == L.KIND_DIFFUSE:
-            avg = self.cperp * L_DIFFUSE_AVG2 + self.cpar
-        elif kind == L.KIND_TRANSMITTED_DIFFUSE:
-            avg = self.cperp
-        else:
-            avg = K.fresnel_hemispherical_average(self.cperp, self.cpar)
-        return K.luminance(avg)
-
-    def scaled(self, factor) -> "Lobe":
-        f = np.asarray(factor, dtype=np.float64)
-        f = f[..., None] if f.ndim == 1 else f
-        return dataclasses.replace(self, cperp=self.cperp * f, cpar=self.cpar * f)
-
-
-L_DIFFUSE_AVG2 = (20.0 / 21.0) ** 2
-
 
 def as_unit_vectors(value, name, default):
     """(P, 3) float64 unit vectors from ``value`` (or ``default``); SmitsError naming ``name``."""
