@@ -1,5 +1,14 @@
-"""Converters between Smits materials and UsdPreviewSurface / MaterialX.
+"""Converters between Smits materials and UsdPreviewSurface / MaterialX (installed as ``usdsmits.converters``).
 
-Installed as ``usdsmits.converters``. Not implemented yet: see the
-converters issue. Importing this package gives nothing but this note.
+What exists so far: CPU models of the targets, each with eval and directional albedo, tested against
+their specifications' stated behaviour:
+
+- :mod:`.preview_surface`: UsdPreviewSurface as Storm's ``previewSurface.glslfx`` evaluates it
+  (``exact=True``, with Storm's constants and epsilons) or as the textbook model it approximates;
+- :mod:`.openpbr`: the parts of OpenPBR Surface the conversion uses (base metal/dielectric,
+  specular, coat, transmission, thin-walled, emission, geometry_opacity), following MaterialX's
+  ``open_pbr_surface`` graph; shared pieces in :mod:`.microfacet`.
+
+Not written yet: the Standard Surface model, the fitting, the conversions themselves and their
+reports (see the converters issue).
 """
