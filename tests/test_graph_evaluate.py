@@ -86,3 +86,48 @@ def test_missing_texture_falls_back_with_a_warning(tmp_path):
     with pytest.warns(UserWarning, match="gone.png"):
         stack = evaluate_graph(graph, _points(16), fast=False)
     np.testing.assert_allclose(stack.layers[1].presence, 0.25)
+
+
+def test_leaf_veins_read_light_from_the_front_and_dark_from_behind():
+    """The notes' leaf: veins brighter than the blade when lit from the viewer's side, darker when
+    the light shines through from behind."""
+    graph = _graph("leaf.usda")
+    points = _points(4000, seed=3)
+    stack = evaluate_graph(graph, points, fast=False)
+    veins = stack.layers[1].presence
+    on, off = veins > 0.8, veins < 0.05
+    assert on.sum() > 20 and off.sum() > 20
+    lobes = stack.collapse(normal=points.normal, tangent=points.tangent)
+    n = points.n
+    wo = np.tile([0.0, 0.2, 0.98], (n, 1))
+    wo /= np.linalg.norm(wo, axis=1, keepdims=True)
+    front_light = np.tile([0.3, -0.3, 0.906], (n, 1))
+    back_light = -front_light
+    lum = np.array([0.2126, 0.7152, 0.0722])
+    lit_front = us.eval_bsdf(lobes, wo, front_light) @ lum
+    lit_back = us.eval_bsdf(lobes, wo, back_light) @ lum
+    assert lit_front[on].mean() > 1.2 * lit_front[off].mean()
+    assert lit_back[on].mean() < 0.8 * lit_back[off].mean()
+
+
+def test_compiled_graph_evaluates_like_the_graph_and_reuses_its_nodes():
+    graph = _graph("painted_metal.usda")
+    compiled = graph.compile()
+    objects = dict(compiled._objects)
+    assert len(objects) == len(graph.pattern_nodes())
+    points = _points(300, seed=5)
+    a = compiled.evaluate(points, fast=False)
+    b = graph.evaluate(points, fast=False)
+    for la, lb in zip(a.layers, b.layers):
+        np.testing.assert_array_equal(np.asarray(la.presence), np.asarray(lb.presence))
+    compiled.evaluate(_points(50, seed=6), fast=False)
+    assert all(compiled._objects[k] is v for k, v in objects.items())  # built once
+
+
+def test_unknown_pattern_node_is_reported_at_compile_time():
+    from usdsmits.usd.material import PatternNode
+
+    graph = _graph("painted_metal.usda")
+    graph.layers[1].presence.node.id = "ND_noise3d_float"
+    with pytest.raises(us.SmitsError, match="ND_noise3d_float"):
+        graph.compile()

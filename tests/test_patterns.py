@@ -427,3 +427,15 @@ def test_mip_load_builds_pyramid_and_reads_levels(tmp_path):
         MipTexture.load(str(tmp_path / "none.exr"))
     with pytest.raises(SmitsError, match="wrap_s"):
         mip.sample([0.5], [0.5], [0], [0], [0], [0], "repeatx", "clamp")
+
+
+def test_primvar_reader_matrix_reads_4x4_and_falls_back_to_identity():
+    from usdsmits.patterns import PrimvarReader, ShadingPoints
+
+    n = 3
+    mats = np.tile(np.arange(16.0).reshape(1, 4, 4), (n, 1, 1))
+    points = ShadingPoints(st=np.zeros((n, 2)), primvars={"xf": mats.reshape(n, 16)})
+    np.testing.assert_array_equal(PrimvarReader("xf", "matrix").evaluate(points), mats)
+    with pytest.warns(UserWarning, match="missing_xf"):
+        fb = PrimvarReader("missing_xf", "matrix").evaluate(points)
+    np.testing.assert_array_equal(fb, np.tile(np.eye(4), (n, 1, 1)))

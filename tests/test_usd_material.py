@@ -263,10 +263,20 @@ BAD_CASES["cycle"] = (_cycle, f"{M}/A", "", r"cyclic connections")
 
 
 @pytest.mark.parametrize("case", sorted(BAD_CASES))
-def test_bad_networks(tmp_path, case):
+def test_bad_networks(tmp_path, case, capsys):
     edit, prim, attribute, pattern = BAD_CASES[case]
     path = _bad(tmp_path, edit)
     _expect(path, prim, attribute, pattern)
+    # the CLI: one line on stderr naming the file and the prim, no traceback; the exit codes
+    from usdsmits.cli.main import main
+
+    capsys.readouterr()
+    assert main(["inspect", path]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and path in err[0] and f"<{prim}>" in err[0], err
+    assert main(["validate", path]) == 1
+    out = capsys.readouterr().out
+    assert f"<{prim}>" in out and "Traceback" not in out
 
 
 # --- validate findings ---------------------------------------------------------------------

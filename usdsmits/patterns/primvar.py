@@ -23,6 +23,8 @@ PRIMVAR_READER_TYPES = {
     "normal": (3, np.float64, (0.0, 0.0, 0.0)),
     "point": (3, np.float64, (0.0, 0.0, 0.0)),
     "vector": (3, np.float64, (0.0, 0.0, 0.0)),
+    # matrix4d; the result is (N, 4, 4) (row-major, as Gf.Matrix4d)
+    "matrix": (16, np.float64, tuple(np.eye(4).ravel())),
 }
 
 
@@ -69,6 +71,8 @@ class PrimvarReader:
             return out
         if k == 1:
             return np.full(n, self.fallback[0], dtype=dtype)
+        if self.type == "matrix":
+            return np.tile(self.fallback.reshape(1, 4, 4), (n, 1, 1))
         return np.tile(self.fallback, (n, 1))
 
     def evaluate(self, points: ShadingPoints) -> np.ndarray:
@@ -90,6 +94,11 @@ class PrimvarReader:
                 raise SmitsError(
                     f"{self.shader_id}: primvar {self.varname!r} has {arr.shape[1]} components, expected 1")
             return arr.reshape(n).astype(dtype)
+        if self.type == "matrix":
+            if arr.shape not in ((n, 16), (n, 4, 4)):
+                raise SmitsError(
+                    f"{self.shader_id}: primvar {self.varname!r} has shape {arr.shape}, expected ({n}, 4, 4)")
+            return arr.reshape(n, 4, 4).astype(dtype)
         if arr.ndim != 2 or arr.shape[1] != k:
             raise SmitsError(
                 f"{self.shader_id}: primvar {self.varname!r} has shape {arr.shape}, expected ({n}, {k})")

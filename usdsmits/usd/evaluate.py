@@ -1,6 +1,8 @@
 """Evaluate a :class:`~usdsmits.usd.material.MaterialGraph` at N shading points into a Stack.
 
-``evaluate_graph(graph, points)`` (also ``graph.evaluate(points)``) walks the
+``compile_graph(graph)`` (also ``graph.compile()``) builds each pattern node's
+evaluator once (validating its inputs); ``compiled.evaluate(points)``, like
+``evaluate_graph(graph, points)`` and ``graph.evaluate(points)``, walks the
 pattern network of each connected input once per call (each node is computed
 once and shared), turns tangent-space ``normal`` / ``diffuseNormal`` into world
 space with the points' tangent frame, validates every evaluated input (NaN or
@@ -26,19 +28,51 @@ from usdsmits.model.params import PARAM_SPECS, SmitsParams
 from usdsmits.patterns import PrimvarReader, ShadingPoints, Transform2d, UVTexture
 from usdsmits.usd.material import Asset, Connection, MaterialGraph
 
-__all__ = ["evaluate_graph"]
+__all__ = ["evaluate_graph", "compile_graph", "CompiledGraph"]
 
 _COLOR_INPUTS = {spec.name for spec in PARAM_SPECS if spec.kind == "color"} | {"emissive_color"}
 
 
 class _Evaluator:
-    def __init__(self, graph: MaterialGraph, points: ShadingPoints, working_space: str, fast: bool):
+    def __init__(self, graph: MaterialGraph, points: ShadingPoints, working_space: str, fast: bool,
+                 objects: dict | None = None):
         self.graph = graph
         self.points = points
         self.working_space = working_space
         self.fast = fast
         self.cache: dict[int, dict] = {}
+        self.objects = {} if objects is None else objects  # pattern node -> its evaluator object
         self.base_dir = os.path.dirname(os.path.abspath(graph.file)) if graph.file else os.getcwd()
+
+    def build(self, node):
+        """The evaluator object of a pattern node (built once, kept in ``objects``)."""
+        obj = self.objects.get(id(node))
+        if obj is not None:
+            return obj
+        inputs = {k: self.constant(v) for k, v in node.inputs.items() if not isinstance(v, Connection)}
+        ident = node.id
+        if ident == "UsdUVTexture":
+            path = inputs.get("file", "")
+            if path and not os.path.isabs(path):
+                resolved = node.inputs.get("file")
+                path = resolved.resolved if isinstance(resolved, Asset) and resolved.resolved else \
+                    os.path.normpath(os.path.join(self.base_dir, path))
+            obj = UVTexture(path, wrapS=inputs.get("wrapS", "useMetadata"), wrapT=inputs.get("wrapT", "useMetadata"),
+                            fallback=inputs.get("fallback", (0, 0, 0, 1)), scale=inputs.get("scale", (1, 1, 1, 1)),
+                            bias=inputs.get("bias", (0, 0, 0, 0)),
+                            sourceColorSpace=inputs.get("sourceColorSpace", "auto"),
+                            working_space=self.working_space)
+        elif ident.startswith("UsdPrimvarReader_"):
+            varname = str(inputs.get("varname", ""))
+            obj = PrimvarReader(varname, ident[len("UsdPrimvarReader_"):], inputs.get("fallback"))
+        elif ident == "UsdTransform2d":
+            obj = Transform2d(rotation=inputs.get("rotation", 0.0), scale=inputs.get("scale", (1.0, 1.0)),
+                              translation=inputs.get("translation", (0.0, 0.0)))
+        else:
+            raise SmitsError(f"{self.where(node)}: cannot evaluate pattern node {ident!r} "
+                             "(supported: UsdUVTexture, UsdPrimvarReader_*, UsdTransform2d)")
+        self.objects[id(node)] = obj
+        return obj
 
     def where(self, node):
         return f"{self.graph.file or '<graph>'}: <{node.path}>"
@@ -65,36 +99,19 @@ class _Evaluator:
             return self.cache[key]
         self.cache[key] = None  # cycle guard
         ident = node.id
-        inputs = {k: self.constant(v) for k, v in node.inputs.items() if not isinstance(v, Connection)}
         try:
+            obj = self.build(node)
             if ident == "UsdUVTexture":
                 st, dx, dy = self.st_of(node)
-                path = inputs.get("file", "")
-                if path and not os.path.isabs(path):
-                    resolved = node.inputs.get("file")
-                    path = resolved.resolved if isinstance(resolved, Asset) and resolved.resolved else \
-                        os.path.normpath(os.path.join(self.base_dir, path))
-                tex = UVTexture(path, wrapS=inputs.get("wrapS", "useMetadata"), wrapT=inputs.get("wrapT", "useMetadata"),
-                                fallback=inputs.get("fallback", (0, 0, 0, 1)), scale=inputs.get("scale", (1, 1, 1, 1)),
-                                bias=inputs.get("bias", (0, 0, 0, 0)),
-                                sourceColorSpace=inputs.get("sourceColorSpace", "auto"),
-                                working_space=self.working_space)
-                out = tex.outputs(self.points.with_st(st, dx, dy), fast=self.fast)
+                out = obj.outputs(self.points.with_st(st, dx, dy), fast=self.fast)
             elif ident.startswith("UsdPrimvarReader_"):
-                kind = ident[len("UsdPrimvarReader_"):]
-                varname = str(inputs.get("varname", ""))
-                if varname == "st" and "st" not in self.points.primvars:
+                if obj.varname == "st" and "st" not in self.points.primvars:
                     out = {"result": self.points.st, "_dx": self.points.dst_dx, "_dy": self.points.dst_dy}
                 else:
-                    out = {"result": PrimvarReader(varname, kind, inputs.get("fallback")).evaluate(self.points)}
-            elif ident == "UsdTransform2d":
-                st, dx, dy = self.st_of(node)
-                xf = Transform2d(rotation=inputs.get("rotation", 0.0), scale=inputs.get("scale", (1.0, 1.0)),
-                                 translation=inputs.get("translation", (0.0, 0.0)))
-                out = {"result": xf.apply(st), "_dx": xf.apply_vectors(dx), "_dy": xf.apply_vectors(dy)}
+                    out = {"result": obj.evaluate(self.points)}
             else:
-                raise SmitsError(f"{self.where(node)}: cannot evaluate pattern node {ident!r} "
-                                 "(supported: UsdUVTexture, UsdPrimvarReader_*, UsdTransform2d)")
+                st, dx, dy = self.st_of(node)
+                out = {"result": obj.apply(st), "_dx": obj.apply_vectors(dx), "_dy": obj.apply_vectors(dy)}
         except SmitsError as exc:
             message = str(exc)
             if not message.startswith(self.graph.file or "\0"):
@@ -131,14 +148,40 @@ class _Evaluator:
         return self.points.world_from_tangent(arr)
 
 
+class CompiledGraph:
+    """A material's pattern network prepared once: every node's evaluator object built (and its
+    inputs validated); :meth:`evaluate` then runs it over any batch of shading points."""
+
+    def __init__(self, graph: MaterialGraph, working_space: str = "lin_rec709"):
+        self.graph = graph
+        self.working_space = working_space
+        self._objects: dict = {}
+        probe = _Evaluator(graph, ShadingPoints(st=np.zeros((1, 2))), working_space, False, self._objects)
+        for node in graph.pattern_nodes():
+            try:
+                probe.build(node)
+            except SmitsError as exc:
+                message = str(exc)
+                raise SmitsError(message if message.startswith(graph.file or "\0")
+                                 else f"{probe.where(node)}: {message}") from None
+
+    def evaluate(self, points: ShadingPoints, fast: bool | None = None):
+        return evaluate_graph(self.graph, points, self.working_space, fast, _objects=self._objects)
+
+
+def compile_graph(graph: MaterialGraph, working_space: str = "lin_rec709") -> CompiledGraph:
+    """Prepare ``graph`` once for repeated evaluation (:class:`CompiledGraph`)."""
+    return CompiledGraph(graph, working_space)
+
+
 def evaluate_graph(graph: MaterialGraph, points: ShadingPoints, working_space: str = "lin_rec709",
-                   fast: bool | None = None):
+                   fast: bool | None = None, _objects: dict | None = None):
     """The :class:`usdsmits.Stack` of ``graph`` at ``points`` (every connected input evaluated)."""
     from usdsmits.model.layering import Layer, Stack
 
     if not isinstance(points, ShadingPoints):
         raise SmitsError(f"points: expected ShadingPoints, got {type(points).__name__}")
-    ev = _Evaluator(graph, points, working_space, points.n >= 4096 if fast is None else fast)
+    ev = _Evaluator(graph, points, working_space, points.n >= 4096 if fast is None else fast, _objects)
     layers = []
     for k, rec in enumerate(graph.layers):
         where = f"{graph.file or '<graph>'}: <{rec.path or graph.surface_path or graph.path}>"

@@ -217,6 +217,12 @@ class MaterialGraph:
     def is_constant(self) -> bool:
         return not self.connections()
 
+    def compile(self, working_space="lin_rec709"):
+        """Prepare the pattern network once (:class:`usdsmits.usd.evaluate.CompiledGraph`)."""
+        from usdsmits.usd.evaluate import compile_graph
+
+        return compile_graph(self, working_space)
+
     def evaluate(self, points, working_space="lin_rec709", fast=None):
         """The :class:`usdsmits.Stack` at N shading points (:func:`usdsmits.usd.evaluate.evaluate_graph`)."""
         from usdsmits.usd.evaluate import evaluate_graph
