@@ -346,6 +346,8 @@ def test_material_summary_lists_layers_in_order(tmp_path):
     assert "color = (0.95, 0.64, 0.54)" in text
     assert "normal <- </World/Looks/DustyCopper/NormalMap.outputs:rgb>" in text
     assert "presence = 0.3" in text
+    assert "collapsed lobes, energy at normal incidence:" in text  # the lobe summary
+    assert "front.diffuse" in text and "front.reflection0" in text
     # The Material itself can be selected too.
     assert "Lacquer" in material_summary(stage.GetPrimAtPath("/World/Looks/DustyCopper"))
     # A prim without a material says so.

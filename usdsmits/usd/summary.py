@@ -179,7 +179,8 @@ def material_summary(prim) -> str:
 
     Lists the bound material, its ``SmitsSurface`` base layer and the
     ``SmitsLayer`` shaders on ``inputs:layers`` bottom to top, each input's
-    authored value or connection source path.
+    authored value or connection source path, and the lobes of the collapsed
+    stack with their energy at normal incidence.
     """
     s = collect_network(prim)
     lines = [f"Prim <{s.prim}>"]
@@ -195,4 +196,24 @@ def material_summary(prim) -> str:
             _format_shader(f"layer {k}", layer, lines)
     for problem in s.problems:
         lines.append(f"  problem: {problem}")
+    if s.surface is not None and not s.problems:
+        lines.extend(_lobe_lines(prim.GetStage().GetPrimAtPath(s.material)))
     return "\n".join(lines)
+
+
+def _lobe_lines(material_prim) -> list[str]:
+    """The collapsed lobes and their energies at normal incidence (connected inputs at fallbacks)."""
+    from usdsmits.errors import SmitsError
+    from usdsmits.usd.inspect import inspect_material
+
+    try:
+        report = inspect_material(material_prim)
+    except SmitsError as exc:
+        return [f"  lobes: cannot collapse the stack ({exc})"]
+    out = ["  collapsed lobes, energy at normal incidence:"]
+    for lobe in report["lobes"]:
+        rgb = ", ".join(f"{x:.3g}" for x in lobe["rgb"])
+        out.append(f"    {lobe['lobe']:<24} {lobe['energy']:.4f}  rgb ({rgb})")
+    if report["fallbacks"]:
+        out.append(f"  ({len(report['fallbacks'])} connected input(s) taken at their fallbacks for the energies)")
+    return out
