@@ -20,6 +20,8 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) bench/evaluator.py
+	$(PY) bench/layering_cost.py
+	$(PY) bench/layering_accuracy.py
 
 tables: $(STAMP)
 	$(PY) -m usdsmits.model.tables.precompute
