@@ -185,8 +185,11 @@ def _finish(part: _Part, matrix: np.ndarray, where: str) -> _Finished | None:
 def _orthonormal_tangent(t: np.ndarray, n: np.ndarray) -> np.ndarray:
     t = t - n * np.sum(t * n, axis=-1, keepdims=True)
     length = np.linalg.norm(t, axis=-1, keepdims=True)
-    fallback = _any_perpendicular(n)
-    return np.where(length > 1e-12, t / np.where(length > 0, length, 1.0), fallback)
+    bad = length[..., 0] <= 1e-12
+    t = t / np.where(bad[..., None], 1.0, length)
+    if bad.any():
+        t[bad] = _any_perpendicular(n[bad])
+    return t
 
 
 def _uv_tangents(p, corners, st, n):
@@ -200,15 +203,21 @@ def _uv_tangents(p, corners, st, n):
     tri_b = (e2 * d1[:, 0:1] - e1 * d2[:, 0:1]) * r
     # weight each triangle's contribution by its corner angle would be MikkTSpace-like; area (the
     # unnormalized derivative magnitude) weighting is the classic Lengyel accumulation.
-    key = np.column_stack([corners.reshape(-1).astype(np.float64),
-                           st.reshape(-1, 2).astype(np.float32).astype(np.float64)])
-    _, inverse = np.unique(key, axis=0, return_inverse=True)
-    inverse = inverse.reshape(-1)
+    flat_pt = corners.reshape(-1)
+    flat_st = st.reshape(-1, 2).astype(np.float32)
+    by_point = np.zeros((int(flat_pt.max()) + 1, 2), np.float32)
+    by_point[flat_pt] = flat_st
+    if np.array_equal(by_point[flat_pt], flat_st):
+        inverse = flat_pt                       # one st per point: the point is the vertex
+    else:                                       # UV seams: a vertex is a (point, st) pair
+        key = np.column_stack([flat_pt.astype(np.float64), flat_st.astype(np.float64)])
+        _, inverse = np.unique(key, axis=0, return_inverse=True)
+        inverse = inverse.reshape(-1)
     count = int(inverse.max()) + 1
-    acc_t = np.zeros((count, 3))
-    acc_b = np.zeros((count, 3))
-    np.add.at(acc_t, inverse, np.repeat(tri_t, 3, axis=0))
-    np.add.at(acc_b, inverse, np.repeat(tri_b, 3, axis=0))
+    rep_t = np.repeat(tri_t, 3, axis=0)
+    rep_b = np.repeat(tri_b, 3, axis=0)
+    acc_t = np.stack([np.bincount(inverse, rep_t[:, k], count) for k in range(3)], axis=1)
+    acc_b = np.stack([np.bincount(inverse, rep_b[:, k], count) for k in range(3)], axis=1)
     t = acc_t[inverse].reshape(p.shape)
     b = acc_b[inverse].reshape(p.shape)
     t = _orthonormal_tangent(t, n)
@@ -443,7 +452,11 @@ class _UsdLoader:
         indices = np.asarray(_get(pi.GetProtoIndicesAttr(), self.time, []), dtype=np.int64)
         if len(indices) == 0 or not protos:
             return
-        xforms = pi.ComputeInstanceTransformsAtTime(self.time, self.time)
+        # ExcludeProtoXform: the prototype root's own transform comes from the walk below (relative
+        # to the prototype's parent), so nested prims of the prototype get it exactly once.
+        xforms = pi.ComputeInstanceTransformsAtTime(self.time, self.time,
+                                                    self.UsdGeom.PointInstancer.ExcludeProtoXform,
+                                                    self.UsdGeom.PointInstancer.IgnoreMask)
         inst = np.array([np.array(m, dtype=np.float64) for m in xforms]).reshape(-1, 4, 4)
         if len(inst) != len(indices):
             raise SmitsError(f"{self.source}: {prim.GetPath()}: PointInstancer transforms ({len(inst)}) "
@@ -464,7 +477,7 @@ class _UsdLoader:
         self.cameras.append(dict(
             path=str(prim.GetPath()), matrix=self._matrix(prim, base, extra),
             focal_length=cam.focalLength, horizontal_aperture=cam.horizontalAperture,
-            vertical_aperture=cam.verticalAperture, clipping_range=tuple(cam.clippingRange),
+            vertical_aperture=cam.verticalAperture, clipping_range=(cam.clippingRange.min, cam.clippingRange.max),
             projection=str(cam.projection), f_stop=cam.fStop, focus_distance=cam.focusDistance))
 
     # -- geometry
