@@ -18,7 +18,14 @@ def test_wheel_contains_plugin_tables_and_remapped_packages(tmp_path):
                      "usdsmits/schema/generatedSchema.usda", "usdsmits/schema/usdviewPlugin/plugInfo.json",
                      "usdsmits/model/tables/highlight.npz", "usdsmits/model/tables/anisotropic.npz",
                      "usdsmits/converters/__init__.py", "usdsmits/patterns/texture.py",
-                     "usdsmits/usd/usdview_plugin.py"):
+                     "usdsmits/usd/usdview_plugin.py", "usdsmits/trace/scene.py"):
         assert required in names, required
+    # every package of the source tree is in the wheel (a missing entry in pyproject's list would drop it)
+    for folder in ("usdsmits", "converters"):
+        for dirpath, _, files in os.walk(os.path.join(ROOT, folder)):
+            if "__init__.py" in files and "__pycache__" not in dirpath:
+                rel = os.path.relpath(dirpath, ROOT).replace(os.sep, "/")
+                rel = rel.replace("converters", "usdsmits/converters", 1) if folder == "converters" else rel
+                assert f"{rel}/__init__.py" in names, rel
     tops = {n.split("/", 1)[0] for n in names}
     assert "converters" not in tops and "schema" not in tops  # nothing generic in site-packages
