@@ -223,18 +223,31 @@ def _grid(m):
     return a.ravel(), b.ravel()
 
 
+_U1_POWER = 2
+
+
+def _u1_rows(m):
+    """Rows of the VNDF grid in u1 (radius² on Heitz's disk) and their weights.
+
+    u1 = 1 − (1 − v)^k on a midpoint grid in v, weight k(1 − v)^(k−1)/m (the
+    exact cell width to second order; the weights sum to 1 exactly). k = 2
+    refines the grazing tail moderately. (An earlier version used
+    u1 = 1 − e^(−s), s ∈ [0, 14]: for rough lobes ~80 % of the rows then fell
+    on half vectors whose reflection is under the horizon, the lobe body and
+    the horizon cut-off got a handful of rows, and the result aliased with m:
+    E(μ=1, r=0.5) = 0.9116 at 32×32 vs 0.9158 exact, 0.284 vs 0.307 at r=1.)"""
+    k = _U1_POWER
+    v = (np.arange(m) + 0.5) / m
+    return 1.0 - (1.0 - v) ** k, k * (1.0 - v) ** (k - 1) / m
+
+
 def vndf_grid(wo, alpha, m):
     """Visible GGX normals for each wo (N, 3) on an m×m stratified grid (Heitz
     2018): returns h (N, S, 3) and the density of h in the visible-normal
     distribution D_wo(h) divided by the sample's quadrature weight (N, S), so
     that the mean of f/density over the grid is the integral."""
-    # u1 = 1 − e^(−s) on a uniform s grid resolves the far tail of the
-    # distribution (grazing half vectors); each sample carries weight W/m.
-    sm = 14.0
-    sg = (np.arange(m) + 0.5) * (sm / m)
-    W = np.exp(-sg) * (sm / m)
-    W = W / W.sum()
-    uu1, uu2 = np.meshgrid(1.0 - np.exp(-sg), (np.arange(m) + 0.5) / m, indexing="ij")
+    u1r, W = _u1_rows(m)
+    uu1, uu2 = np.meshgrid(u1r, (np.arange(m) + 0.5) / m, indexing="ij")
     u1, u2 = uu1.ravel(), uu2.ravel()
     wq = np.repeat(W * m, m)          # relative weight per sample (mean of wq = 1)
     a = alpha[:, None]
@@ -289,9 +302,8 @@ def _tables():
     wo = np.stack([np.sqrt(1.0 - M * M), np.zeros_like(M), M], -1)
     alpha = alpha_from_roughness(Rr)
     h, dq = vndf_grid(wo, alpha, 32)
-    sg = (np.arange(32) + 0.5) * (14.0 / 32)
-    W = np.exp(-sg)
-    wq = np.repeat(W / W.sum() * 32, 32)
+    _, W = _u1_rows(32)
+    wq = np.repeat(W * 32, 32)
     coh = np.maximum(np.sum(wo[:, None, :] * h, -1), 0.0)
     wi = 2.0 * coh[..., None] * h - wo[:, None, :]
     g = np.where(wi[..., 2] > 0, smith_G2(M[:, None], wi[..., 2], alpha[:, None]) / smith_G1(M[:, None], alpha[:, None]), 0.0)
