@@ -41,11 +41,20 @@ def _directions(v, name, dtype, n=None):
         a = a[None, :]
     if a.ndim != 2 or a.shape[1] != 3:
         raise SmitsError(f"{name}: expected (N, 3) directions, got shape {np.shape(v)}")
-    if n is not None and a.shape[0] != n:
-        if a.shape[0] != 1:
-            raise SmitsError(f"{name}: {a.shape[0]} directions do not match {n}")
-        a = np.broadcast_to(a, (n, 3))
-    return [np.ascontiguousarray(a[:, k], dtype=dtype) for k in range(3)]
+    if n is None:
+        n = a.shape[0]
+    if a.shape[0] not in (1, n):
+        raise SmitsError(f"{name}: {a.shape[0]} directions do not match {n}")
+    a = np.ascontiguousarray(a, dtype=dtype)
+    x, y, z = (np.empty(n, dtype=dtype) for _ in range(3))
+    kernels.split_xyz(a, x, y, z)
+    return [x, y, z]
+
+
+def _rows(x, y, z):
+    out = np.empty((x.size, 3), dtype=x.dtype)
+    kernels.join_xyz(x, y, z, out)
+    return out
 
 
 def _check_lobes(lobes):
@@ -75,7 +84,7 @@ def eval_pdf_bsdf(lobes: LobeSet, wo, wi, want_pdf=True):
     out = np.empty((4, n), dtype=dt)
     kernels.eval_pdf_chunked(*_expanded(lobes, n), wox, woy, woz, wix, wiy, wiz,
                              out[0], out[1], out[2], out[3], want_pdf)
-    return np.ascontiguousarray(out[:3].T), out[3]
+    return _rows(out[0], out[1], out[2]), out[3]
 
 
 def eval_bsdf(lobes: LobeSet, wo, wi) -> np.ndarray:
@@ -97,16 +106,15 @@ def sample_bsdf(lobes: LobeSet, wo, u) -> BsdfSample:
     u = np.asarray(u)
     if u.ndim != 2 or u.shape[1] != 3:
         raise SmitsError(f"u: expected (N, 3) uniform numbers, got shape {u.shape}")
-    if u.shape[0] != n:
-        u = np.broadcast_to(u, (n, 3))
-    u0, u1, u2 = (np.ascontiguousarray(u[:, k], dtype=dt) for k in range(3))
+    u0, u1, u2 = _directions(u, "u", dt, n)
     wi = np.empty((3, n), dtype=dt)
     weight = np.empty((3, n), dtype=dt)
     pdf = np.empty(n, dtype=dt)
     lobe = np.empty(n, dtype=np.int32)
     kernels.sample_points(*_expanded(lobes, n), wox, woy, woz, u0, u1, u2,
                           wi[0], wi[1], wi[2], weight[0], weight[1], weight[2], pdf, lobe)
-    return BsdfSample(wi=np.ascontiguousarray(wi.T), weight=np.ascontiguousarray(weight.T), pdf=pdf, lobe=lobe)
+    return BsdfSample(wi=_rows(wi[0], wi[1], wi[2]), weight=_rows(weight[0], weight[1], weight[2]), pdf=pdf,
+                      lobe=lobe)
 
 
 def albedo(lobes: LobeSet, wo, samples: int = 4096, seed: int = 0):

@@ -908,3 +908,28 @@ def eval_pdf_chunked(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, 
     stride = 1 if F.shape[1] > 1 else 0
     return _eval_pdf_chunked(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, wox, woy, woz, wix, wiy, wiz,
                              out_r, out_g, out_b, out_pdf, bool(want_pdf), stride)
+
+
+# --- layout conversions for the public API (parallel: single-threaded numpy copies halved the
+# API's two-thread throughput) ------------------------------------------------------------
+
+@numba.njit(parallel=True, **_jit)
+def split_xyz(a, x, y, z):
+    """(N, 3) or (1, 3) rows into separate x, y, z arrays of length N (broadcasting one row)."""
+    n = x.size
+    stride = 0 if a.shape[0] == 1 else 1
+    for i in numba.prange(n):
+        j = i * stride
+        x[i] = a[j, 0]
+        y[i] = a[j, 1]
+        z[i] = a[j, 2]
+
+
+@numba.njit(parallel=True, **_jit)
+def join_xyz(x, y, z, out):
+    """Separate x, y, z arrays into an (N, 3) array."""
+    for i in numba.prange(x.size):
+        out[i, 0] = x[i]
+        out[i, 1] = y[i]
+        out[i, 2] = z[i]
+
