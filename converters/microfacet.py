@@ -23,12 +23,20 @@ ALPHA_MIN = 1e-4
 _EPS = 1e-12
 
 __all__ = [
+    "color_default",
     "ALPHA_MIN", "alpha_from_roughness", "ggx_D", "ggx_lambda", "smith_G1", "smith_G2",
     "fresnel_dielectric", "fresnel_conductor", "fresnel_f82_tint", "artistic_ior",
     "ior_to_f0", "f0_to_ior", "ggx_reflection", "ggx_transmission", "refract",
     "diel_albedo", "ggx_albedo_white", "ggx_albedo_avg", "fresnel_avg", "kulla_conty",
     "lambert", "oren_nayar_qualitative", "eon_diffuse", "vndf_grid", "cosine_grid",
 ]
+
+
+def color_default(*v):
+    """A dataclass default of a color (a fresh float64 array per instance)."""
+    from dataclasses import field
+
+    return field(default_factory=lambda: np.array(v, dtype=np.float64))
 
 
 # --------------------------------------------------------------------- GGX --

@@ -36,19 +36,16 @@ give zero unless thin-walled (two-sided).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from . import microfacet as mf
 from .microfacet import SmitsError
+from .microfacet import color_default as _c
 
 __all__ = ["OpenPBRParams", "eval_openpbr", "openpbr_albedo", "emission_openpbr"]
-
-
-def _c(*v):
-    return field(default_factory=lambda: np.array(v, dtype=np.float64))
 
 
 @dataclass

@@ -44,22 +44,19 @@ from below give zero unless thin_walled (two-sided).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from . import microfacet as mf
 from .microfacet import SmitsError
+from .microfacet import color_default as _c
 
 __all__ = ["StandardSurfaceParams", "eval_standard_surface", "standard_surface_albedo",
            "emission_standard_surface"]
 
 _LUMA = np.array([0.2722287, 0.6740818, 0.0536895])   # MaterialX luminance default (ACEScg)
-
-
-def _c(*v):
-    return field(default_factory=lambda: np.array(v, dtype=np.float64))
 
 
 @dataclass
