@@ -849,11 +849,12 @@ def _digest_value(value) -> str:
         return repr(value)
 
 
-def network_digest(material) -> str:
-    """sha256 hex of the Smits network of ``material`` (UsdShade.Material or prim).
+def network_digest(material, context: str = SMITS_CONTEXT) -> str:
+    """sha256 hex of the network of ``material`` (UsdShade.Material or prim) in ``context``.
 
-    Covers every prim reached from ``outputs:smits:surface`` / ``outputs:smits:displacement``
-    through connections: its shader id and, per authored ``inputs:*`` attribute (sorted), the
+    ``context`` is a render context: ``smits`` (default), ``mtlx``, or ``universal`` / ``""``
+    (the plain ``outputs:surface`` network). Covers every prim reached from
+    ``outputs:<context>:surface`` / ``outputs:<context>:displacement`` through connections: its shader id and, per authored ``inputs:*`` attribute (sorted), the
     type, value and connection targets. Paths are written relative to the material, so moving
     or renaming the material does not change the digest; anything else authored on the
     network does.
@@ -870,7 +871,8 @@ def network_digest(material) -> str:
 
     h = hashlib.sha256()
     todo = []
-    for name in (f"outputs:{SMITS_CONTEXT}:surface", f"outputs:{SMITS_CONTEXT}:displacement"):
+    prefix = "outputs:" if context in ("", "universal") else f"outputs:{context}:"
+    for name in (f"{prefix}surface", f"{prefix}displacement"):
         attr = prim.GetAttribute(name)
         if attr:
             targets = list(attr.GetConnections())

@@ -8,7 +8,8 @@
   a SmitsSurface driving a terminal other than ``outputs:smits:surface``.
 - ``missing-texture`` (error): a UsdUVTexture whose file does not resolve.
 - ``stale-conversion`` (error): a Material with ``SmitsConversionAPI`` whose
-  ``smits:conversion:sourceDigest`` differs from :func:`network_digest`.
+  ``smits:conversion:sourceDigest`` differs from :func:`network_digest` of the network in
+  ``smits:conversion:sourceContext`` (smits when unset).
 - ``data-color-space`` (warning): a data input (roughness, metallic, presence,
   transmission, normals, …) fed by a texture read as sRGB (``sourceColorSpace``
   sRGB, or auto on an 8-bit image).
@@ -362,6 +363,22 @@ def _terminal_checks(prim):
 def _conversion_checks(prim):
     if "SmitsConversionAPI" not in prim.GetAppliedSchemas():
         return []
+    attr = prim.GetAttribute("smits:conversion:sourceDigest")
+    recorded = attr.Get() if attr else None
+    ctx_attr = prim.GetAttribute("smits:conversion:sourceContext")
+    context = (ctx_attr.Get() if ctx_attr else None) or "smits"
+    terminal = "outputs:surface" if context == "universal" else f"outputs:{context}:surface"
+    if not prim.GetAttribute(terminal):
+        return [Finding("error", _file_of(prim), str(prim.GetPath()), "smits:conversion:sourceDigest",
+                        f"SmitsConversionAPI names source context {context} but the material has no {terminal}",
+                        "stale-conversion")]
+    current = network_digest(prim, context)
+    if recorded != current:
+        what = "no source digest" if not recorded else f"source digest {recorded[:12]}… differs from {current[:12]}…"
+        return [Finding("error", _file_of(prim), str(prim.GetPath()), "smits:conversion:sourceDigest",
+                        f"derived networks are older than their {context} source ({what}); run usdsmits convert "
+                        "--update", "stale-conversion")]
+    return []
     attr = prim.GetAttribute("smits:conversion:sourceDigest")
     recorded = attr.Get() if attr else None
     if not prim.GetAttribute("outputs:smits:surface"):
