@@ -104,7 +104,7 @@ def cosine_pdf(mi):
     return mi * INV_PI if mi > 0.0 else 0.0
 
 
-@numba.njit(**_jit)
+@numba.njit(**_inline)
 def sample_cosine(u1, u2, nx, ny, nz):
     """Cosine-weighted direction around n (Malley)."""
     r = math.sqrt(u1)
@@ -116,7 +116,7 @@ def sample_cosine(u1, u2, nx, ny, nz):
     return (lx * ax + ly * bx + lz * nx, lx * ay + ly * by + lz * ny, lx * az + ly * bz + lz * nz)
 
 
-@numba.njit(**_jit)
+@numba.njit(**_inline)
 def basis(nx, ny, nz):
     """An orthonormal pair perpendicular to n (Duff et al. 2017)."""
     sign = 1.0 if nz >= 0.0 else -1.0
@@ -214,7 +214,7 @@ def highlight_pdf(p_t, p_b, nx, ny, nz, tx, ty, tz, wox, woy, woz, wix, wiy, wiz
     return direct + folded
 
 
-@numba.njit(**_jit)
+@numba.njit(**_inline)
 def sample_highlight(p_t, p_b, nx, ny, nz, tx, ty, tz, wox, woy, woz, u1, u2):
     """h from D(h)(n·h) (exact anisotropic Gaussian), wi = reflect(wo, h), folded above the horizon."""
     psi = TWO_PI * u1
@@ -249,7 +249,7 @@ def sample_highlight(p_t, p_b, nx, ny, nz, tx, ty, tz, wox, woy, woz, u1, u2):
 
 # --- transmitted highlight: normalized cone (von Mises–Fisher) around the refracted direction
 
-@numba.njit(**_jit)
+@numba.njit(**_inline)
 def transmit_center(eta, nx, ny, nz, wox, woy, woz, mo):
     """Center of the transmitted lobe and whether it is totally reflected."""
     if eta == 1.0:
@@ -286,7 +286,7 @@ def transmit_value_pdf(p, eta, nx, ny, nz, wox, woy, woz, wix, wiy, wiz):
     return value, value + vmf(kappa, dx * mx + dy * my + dz * mz)
 
 
-@numba.njit(**_jit)
+@numba.njit(**_inline)
 def sample_transmit(p, eta, nx, ny, nz, wox, woy, woz, u1, u2):
     mo = nx * wox + ny * woy + nz * woz
     dx, dy, dz, tir = transmit_center(eta, nx, ny, nz, wox, woy, woz, max(mo, 0.0))
@@ -311,7 +311,7 @@ def sample_transmit(p, eta, nx, ny, nz, wox, woy, woz, u1, u2):
 
 # --- the lobe set -------------------------------------------------------------
 
-@numba.njit(**_jit)
+@numba.njit(**_inline)
 def _lobe_weight(kind, F, row, j, mo, coord_fresnel, fresnel_tab):
     """RGB weight of a slot seen from μo for lobe selection (and transmitted Fresnel)."""
     cpr = F[row, j]
@@ -420,7 +420,7 @@ def eval_pdf_point(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, j,
     return vr, vg, vb, pdf
 
 
-@numba.njit(**_jit)
+@numba.njit(**_inline)
 def _selection(F, slot_row, slot_frame, fresnel_tab, j, base, k, sgn, wox, woy, woz):
     row = slot_row[base + k]
     if row < 0:
@@ -431,7 +431,7 @@ def _selection(F, slot_row, slot_frame, fresnel_tab, j, base, k, sgn, wox, woy, 
     return max((sr + sg + sb) * (1.0 / 3.0), 0.0)
 
 
-@numba.njit(**_jit)
+@numba.njit(**_inline)
 def sample_direction(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, j, wox, woy, woz, u0, u1, u2):
     """Choose a lobe with probability ∝ its weight at μo and sample wi from it: (wi, slot id or −1)."""
     fo = F[0, j] * wox + F[1, j] * woy + F[2, j] * woz
