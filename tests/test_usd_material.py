@@ -320,6 +320,14 @@ def test_validate_normal_map_encoding(tmp_path, tex_dir):
     g = MaterialGraph([_layer(normal=_conn(bad, "rgb"), diffuse_normal=_conn(good, "rgb"))], path=M)
     found = _checks(_validate_graph(tmp_path, g), "normal-map-encoding")
     assert [(f.attribute, f.severity) for f in found] == [("inputs:normal", "warning")]
+    # flipped green (DirectX-style) and a z kept in [0, 1] are valid decodings; a half-decoded one is not
+    flipped = _tex(f"{M}/F", f"{tex_dir}/n.png", scale=(2.0, -2.0, 2.0, 1.0), bias=(-1.0, 1.0, -1.0, 0.0))
+    z_unit = _tex(f"{M}/Z", f"{tex_dir}/n.png", scale=(2.0, 2.0, 1.0, 1.0), bias=(-1.0, -1.0, 0.0, 0.0))
+    half = _tex(f"{M}/H", f"{tex_dir}/n.png", scale=(2.0, 2.0, 2.0, 1.0), bias=(-1.0, 0.0, -1.0, 0.0))
+    for node, expected in ((flipped, []), (z_unit, []), (half, [("inputs:normal", "warning")])):
+        g = MaterialGraph([_layer(normal=_conn(node, "rgb"))], path=M)
+        found = _checks(_validate_graph(tmp_path, g), "normal-map-encoding")
+        assert [(f.attribute, f.severity) for f in found] == expected, node.path
 
 
 def test_validate_presence_transmission(tmp_path, tex_dir):
@@ -439,3 +447,35 @@ def test_make_examples_deterministic(tmp_path):
     for name in os.listdir(os.path.join(EXAMPLES, "textures")):
         with open(os.path.join(EXAMPLES, "textures", name), "rb") as a, open(tmp_path / "textures" / name, "rb") as b:
             assert a.read() == b.read(), name
+
+
+def test_relative_texture_paths_follow_the_written_layer(tmp_path):
+    """A graph read from one folder and written into another keeps its textures resolving."""
+    src_dir = tmp_path / "src"
+    (src_dir / "tex").mkdir(parents=True)
+    _png(src_dir / "tex" / "c.png", 3)
+    stage, path = _stage(src_dir)
+    node = PatternNode(f"{M}/Col", "UsdUVTexture", {"file": Asset("tex/c.png")}, {"rgb": "float3"})
+    graph = MaterialGraph([LayerRecord(inputs={**LayerRecord().inputs,
+                                               "color": Connection(node.path, node.id, "rgb", node)})], path=M)
+    write_material(stage, M, graph)
+    stage.Save()
+    reopened = Usd.Stage.Open(path)
+    back = read_material(reopened.GetPrimAtPath(M))
+    out_dir = tmp_path / "elsewhere" / "deeper"
+    out_dir.mkdir(parents=True)
+    stage2, path2 = _stage(out_dir)
+    write_material(stage2, M, back)
+    stage2.Save()
+    reopened2 = Usd.Stage.Open(path2)
+    again = read_material(reopened2.GetPrimAtPath(M))
+    asset = again.layers[0].inputs["color"].node.inputs["file"]
+    assert asset.path == "../../src/tex/c.png"
+    assert os.path.samefile(asset.resolved, src_dir / "tex" / "c.png")
+    # written back beside the original, the authored path is kept as it was
+    stage3, path3 = _stage(src_dir, "again.usda")
+    write_material(stage3, M, back)
+    stage3.Save()
+    reopened3 = Usd.Stage.Open(path3)
+    kept = read_material(reopened3.GetPrimAtPath(M)).layers[0].inputs["color"].node.inputs["file"]
+    assert kept.path == "tex/c.png"

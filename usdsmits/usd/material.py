@@ -663,11 +663,31 @@ def smits_materials(stage):
 # writing
 
 
-def _sdf_value(value, type_name: str):
+def _asset_for_layer(value: "Asset", layer) -> str:
+    """The path to author for ``value`` in ``layer``: a relative authored path is re-anchored to the
+    layer's folder when the asset resolved to a file and the layer is on disk (so it resolves
+    wherever the layer is written); absolute paths stay as written."""
+    import os
+
+    real = getattr(layer, "realPath", "") if layer is not None else ""
+    if not value.resolved or not real or "://" in value.path:
+        return value.path
+    head = value.resolved.split("[", 1)[0] if value.resolved.endswith("]") else value.resolved
+    tail = value.resolved[len(head):]
+    if not os.path.isabs(head):
+        return value.path
+    rel = os.path.relpath(head, os.path.dirname(real)).replace(os.sep, "/")
+    authored = value.path.split("[", 1)[0]
+    if os.path.isabs(authored) or os.path.normpath(authored) == os.path.normpath(rel):
+        return value.path  # absolute, or already resolves from this layer's folder: keep it as written
+    return (rel if rel.startswith("../") else "./" + rel) + tail
+
+
+def _sdf_value(value, type_name: str, layer=None):
     from pxr import Gf, Sdf
 
     if isinstance(value, Asset):
-        return Sdf.AssetPath(value.path)
+        return Sdf.AssetPath(_asset_for_layer(value, layer))
     t = Sdf.ValueTypeNames.Find(type_name)
     if isinstance(value, np.ndarray):
         value = value.tolist()
@@ -766,7 +786,7 @@ def write_material(stage, path, graph: MaterialGraph):
         if default is not None and _same(value, default):
             return
         attr = Sdf.AttributeSpec(spec, f"inputs:{name}", V.Find(type_name))
-        attr.default = _sdf_value(value, type_name)
+        attr.default = _sdf_value(value, type_name, layer)
 
     missing = [p for p in path.GetParentPath().GetPrefixes()
                if not (stage.GetPrimAtPath(p) and stage.GetPrimAtPath(p).IsDefined())]

@@ -14,7 +14,8 @@
   transmission, normals, …) fed by a texture read as sRGB (``sourceColorSpace``
   sRGB, or auto on an 8-bit image).
 - ``normal-map-encoding`` (warning): ``normal`` / ``diffuseNormal`` fed by an
-  8-bit texture without scale (2, 2, 2, ·) and bias (−1, −1, −1, ·).
+  8-bit texture whose scale/bias do not decode [0, 1] to [−1, 1] (scale ±2, bias ∓1 per
+  channel; z may also be scale 1, bias 0).
 - ``presence-transmission`` (warning): presence and transmission driven by the same
   texture file and channel, or presence by a texture named for transmission (and
   the reverse).
@@ -207,6 +208,21 @@ def _feeding_textures(conn: Connection, seen=None):
     return out
 
 
+def _normal_decoding(scale, bias) -> bool:
+    """True when scale/bias map [0, 1] onto [−1, 1] per channel (flips allowed: s = ±2, b = −s/2);
+    z may also stay in [0, 1] (s = 1, b = 0), an encoding some tools write."""
+    try:
+        s = np.asarray(scale, dtype=np.float64)[:3]
+        b = np.asarray(bias, dtype=np.float64)[:3]
+    except (TypeError, ValueError):
+        return False
+    if s.shape != (3,) or b.shape != (3,):
+        return False
+    full = (np.abs(np.abs(s) - 2.0) < 1e-4) & (np.abs(b + s / 2.0) < 1e-4)
+    z_unit = abs(s[2] - 1.0) < 1e-4 and abs(b[2]) < 1e-4
+    return bool(full[0] and full[1] and (full[2] or z_unit))
+
+
 def _close(values, target, k=3) -> bool:
     if values is None:
         return False
@@ -262,7 +278,7 @@ def _graph_checks(graph, file):
                                           in (".png", ".jpg", ".jpeg", ".tga", ".bmp"))
                     scale = node.inputs.get("scale", (1.0, 1.0, 1.0, 1.0))
                     bias = node.inputs.get("bias", (0.0, 0.0, 0.0, 0.0))
-                    if eight and not (_close(scale, 2.0) and _close(bias, -1.0)):
+                    if eight and not _normal_decoding(scale, bias):
                         out.append(Finding("warning", file, prim, attr,
                                            f"normal map {node.path} ({asset.path}) is an 8-bit encoding without "
                                            "scale (2, 2, 2, 1) and bias (-1, -1, -1, 0)", "normal-map-encoding"))
