@@ -1,0 +1,347 @@
+"""The path tracer, its film and the ``render`` verb (DESIGN.md section 7).
+
+Noise tolerances: every estimate is seeded (deterministic), and the bounds below are several standard
+errors wide for the sample counts used (measured spreads are quoted next to each bound).  Delta
+lights with a Lambertian surface are noise-free (one NEE sample per pixel is exact), so those
+comparisons are tight.
+"""
+
+import json
+import math
+import os
+import warnings
+
+import numpy as np
+import pytest
+
+import usdsmits  # noqa: F401  (registers the plugin before stages are opened)
+from usdsmits.cli.main import main
+from usdsmits.model.layering import Layer, Stack
+from usdsmits.model.params import SmitsParams
+from usdsmits.trace.camera import Camera
+from usdsmits.trace.film import EXR_CHANNELS, read_exr
+from usdsmits.trace.integrator import Integrator, MaterialShader, RenderSettings, RenderWarning, render
+from usdsmits.trace.lights import LightWarning, default_dome, load_lights
+from usdsmits.trace.scene import SceneWarning, load_usd_scene
+
+pxr = pytest.importorskip("pxr")
+from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux  # noqa: E402
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+COPPER = os.path.join(ROOT, "examples", "materials", "copper.usda")
+CORPUS = "/work/shared/corpus/usd-wg-assets/test_assets/MaterialXTest/basic.usda"
+
+
+def _shader(**params):
+    return MaterialShader("test", stack=Stack([Layer(SmitsParams(**params))]))
+
+
+def _integrate(stage, lights, shader, camera, **kw):
+    scene = load_usd_scene(stage)
+    kw.setdefault("threads", 1)
+    settings = RenderSettings(**kw)
+    return Integrator(scene, lights, [shader] * (len(scene.materials) + 1), camera, settings).render()
+
+
+def _look_down(height, width_world):
+    """Orthographic camera at y = height looking down -Y (image x = world +X, image up = world -Z)."""
+    return Camera((0, height, 0), [(1, 0, 0), (0, 0, -1), (0, 1, 0)], ortho_width=width_world)
+
+
+def _plane_stage(path, size=4.0):
+    stage = Usd.Stage.CreateNew(str(path))
+    UsdGeom.SetStageUpAxis(stage, "Y")
+    mesh = UsdGeom.Mesh.Define(stage, "/World/Plane")
+    h = size / 2
+    mesh.CreatePointsAttr([(-h, 0, -h), (h, 0, -h), (h, 0, h), (-h, 0, h)])
+    mesh.CreateFaceVertexCountsAttr([4])
+    mesh.CreateFaceVertexIndicesAttr([0, 3, 2, 1])     # counter-clockwise seen from +Y: normal +Y
+    return stage
+
+
+# ----------------------------------------------------------------------------------------------
+# radiometry
+
+
+def test_white_diffuse_sphere_in_uniform_dome_returns_the_dome(tmp_path):
+    stage = Usd.Stage.CreateNew(str(tmp_path / "s.usda"))
+    UsdGeom.Sphere.Define(stage, "/S").GetRadiusAttr().Set(1.0)
+    dome = default_dome(0.75)
+    cam = Camera((0, 0, 4), np.eye(3), tan_half_x=math.tan(math.radians(15)))
+    res = _integrate(stage, [dome], _shader(color=(1, 1, 1), roughness=1.0, metallic=0.0), cam,
+                     width=24, height=24, spp=32, max_depth=2)
+    b = res.aovs["beauty"]
+    a = res.aovs["alpha"][..., 0]
+    inside = a == 1.0
+    assert inside.sum() > 150 and (~inside).sum() > 50
+    # escaped camera rays see the dome exactly
+    np.testing.assert_allclose(b[a == 0.0], 0.75, rtol=1e-6)
+    # a convex white Lambertian sphere: outgoing radiance = dome radiance.  MIS noise per pixel at
+    # 32 spp measured 4.7 % (the uniform dome sampling puts half its samples below the horizon), so
+    # the mean over ~380 pixels has a standard error of 0.25 %: bound 1 %; RMS bound 8 %
+    rel = b[inside][:, 0] / 0.75 - 1
+    assert abs(rel.mean()) < 0.01
+    assert np.sqrt(np.mean(rel ** 2)) < 0.08
+    # the albedo AOV estimates a white surface's albedo: 1 per cosine sample of a Lambertian, but
+    # for the rare sample that the interpolated normal sends below the facet (then 0)
+    alb = res.aovs["albedo"][inside]
+    assert alb.max() <= 1.0 + 1e-5 and alb.min() > 0.9 and alb.mean() > 0.99
+
+
+def test_diffuse_plane_under_distant_light_matches_lambert(tmp_path):
+    stage = _plane_stage(tmp_path / "p.usda")
+    theta = math.radians(35)
+    E = 3.0
+    sun = UsdLux.DistantLight.Define(stage, "/Sun")
+    sun.CreateIntensityAttr(E)
+    sun.CreateAngleAttr(0.0)
+    # the light's +Z (toward the light) tilted from +Y by theta about X
+    UsdGeom.Xformable(sun).AddRotateXOp().Set(-90 + math.degrees(theta))
+    lights = load_lights(stage, add_default_dome=False)
+    assert len(lights) == 1 and lights[0].is_delta
+    np.testing.assert_allclose(lights[0].direction @ [0, 1, 0], math.cos(theta), atol=1e-9)
+    color = np.array([0.8, 0.5, 0.2])
+    res = _integrate(stage, lights, _shader(color=tuple(color), roughness=1.0), _look_down(3, 2.0),
+                     width=8, height=8, spp=2, max_depth=2)
+    expect = color * E * math.cos(theta) / math.pi
+    np.testing.assert_allclose(res.aovs["beauty"].reshape(-1, 3), np.broadcast_to(expect, (64, 3)), rtol=2e-4)
+    np.testing.assert_allclose(res.aovs["normal"].reshape(-1, 3), np.broadcast_to([0, 1, 0], (64, 3)), atol=1e-6)
+    np.testing.assert_allclose(res.aovs["depth"], 3.0, rtol=1e-5)
+
+
+def test_rect_light_units_follow_usdlux(tmp_path):
+    """RectLight of intensity I, normalize off, area A at distance d facing a white Lambertian plane:
+    irradiance I*A/d^2 (small light), outgoing radiance I*A/(pi d^2)."""
+    stage = _plane_stage(tmp_path / "r.usda", size=6.0)
+    rect = UsdLux.RectLight.Define(stage, "/Rect")
+    I, w, h, dist = 400.0, 0.2, 0.1, 2.0
+    rect.CreateIntensityAttr(I)
+    rect.CreateWidthAttr(w)
+    rect.CreateHeightAttr(h)
+    xf = UsdGeom.Xformable(rect)
+    xf.AddTranslateOp().Set((0, dist, 0))
+    xf.AddRotateXOp().Set(-90.0)              # local -Z (emission) -> world -Y, toward the plane
+    lights = load_lights(stage, add_default_dome=False)
+    # a small patch beside the light (seen from above, clear of the light, which blocks rays)
+    x0 = 0.5
+    cam = Camera((x0, 5, 0), [(1, 0, 0), (0, 0, -1), (0, 1, 0)], ortho_width=0.2)
+    shader = _shader(color=(1, 1, 1), roughness=1.0)
+    res = _integrate(stage, lights, shader, cam, width=4, height=4, spp=64, max_depth=2)
+    # expected at the pixel centres: E = I A cos(theta_s) cos(theta_l) / r^2 = I A d^2 / r^4
+    sx = (np.arange(4) + 0.5) / 4 * 2 - 1
+    x = x0 + sx * 0.1
+    z = sx[:, None] * 0.1                       # image rows run along +Z
+    r2 = x[None, :] ** 2 + z ** 2 + dist ** 2
+    expect = I * (w * h) * dist ** 2 / r2 ** 2 / math.pi
+    # 64 light samples per pixel over a 0.2 x 0.1 light: noise ~0.3 %; finite light size < 0.5 %
+    got = res.aovs["beauty"][..., 1]
+    np.testing.assert_allclose(got, expect, rtol=0.02)
+    # normalize on: the same light emits I / A, so the irradiance drops by A
+    rect.CreateNormalizeAttr(True)
+    res2 = _integrate(stage, load_lights(stage, add_default_dome=False), shader, cam, width=4, height=4, spp=64,
+                      max_depth=2)
+    np.testing.assert_allclose(res2.aovs["beauty"][..., 1], expect / (w * h), rtol=0.02)
+
+
+def _sphere_on_plane(tmp_path):
+    stage = _plane_stage(tmp_path / "sp.usda", size=6.0)
+    sph = UsdGeom.Sphere.Define(stage, "/World/Ball")
+    sph.GetRadiusAttr().Set(0.6)
+    UsdGeom.Xformable(sph).AddTranslateOp().Set((0, 0.6, 0))
+    rect = UsdLux.RectLight.Define(stage, "/Key")
+    rect.CreateIntensityAttr(8.0)
+    rect.CreateWidthAttr(1.5)
+    rect.CreateHeightAttr(1.5)
+    xf = UsdGeom.Xformable(rect)
+    xf.AddTranslateOp().Set((1.0, 2.5, 0.5))
+    xf.AddRotateXOp().Set(-90.0)
+    dome = UsdLux.DomeLight.Define(stage, "/Sky")
+    dome.CreateIntensityAttr(0.3)
+    return stage
+
+
+def test_nee_bsdf_and_mis_converge_to_the_same_image(tmp_path):
+    stage = _sphere_on_plane(tmp_path)
+    lights = load_lights(stage)
+    cam = _look_down(4, 3.0)
+    shader = _shader(color=(0.7, 0.6, 0.5), roughness=0.6)
+    imgs = {}
+    for strategy in ("nee", "bsdf", "mis"):
+        res = _integrate(stage, lights, shader, cam, width=16, height=16, spp=640, max_depth=3, strategy=strategy,
+                         threads=2)
+        imgs[strategy] = res.aovs["beauty"].astype(np.float64)
+    # 4x4 blocks of pixels (10240 samples each), differences relative to the image mean.  Measured
+    # at 768 spp: two BSDF-only renders with different seeds differ by up to 6 % in a block (the
+    # noisiest strategy: a small bright light), MIS ones by 2 %; BSDF-only vs MIS 4.6 %
+    blocks = {k: v.reshape(4, 4, 4, 4, 3).mean(axis=(1, 3)) for k, v in imgs.items()}
+    scale = imgs["mis"].mean()
+    for k in ("nee", "bsdf"):
+        rel = np.abs(blocks[k] - blocks["mis"]) / scale
+        assert rel.max() < 0.12, (k, rel.max())
+        assert abs(imgs[k].mean() / scale - 1) < 0.03
+    # and the strategies really differ sample by sample (the option is not ignored)
+    assert not np.array_equal(imgs["nee"], imgs["bsdf"])
+
+
+def test_same_seed_same_image_any_thread_count(tmp_path):
+    stage = _sphere_on_plane(tmp_path)
+    lights = load_lights(stage)
+    cam = _look_down(4, 3.0)
+    shader = _shader(color=(0.7, 0.6, 0.5), roughness=0.3)
+    kw = dict(width=12, height=10, spp=8, max_depth=4, rr_depth=2)
+    a = _integrate(stage, lights, shader, cam, threads=1, **kw).aovs
+    b = _integrate(stage, lights, shader, cam, threads=2, batch_paths=64, **kw).aovs
+    c = _integrate(stage, lights, shader, cam, threads=1, seed=7, **kw).aovs
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    assert not np.array_equal(a["beauty"], c["beauty"])
+
+
+# ----------------------------------------------------------------------------------------------
+# scenes
+
+
+def test_instanced_and_referenced_geometry_renders(tmp_path):
+    asset = Usd.Stage.CreateNew(str(tmp_path / "ball.usda"))
+    root = UsdGeom.Xform.Define(asset, "/Ball")
+    UsdGeom.Sphere.Define(asset, "/Ball/Geom").GetRadiusAttr().Set(0.5)
+    asset.SetDefaultPrim(root.GetPrim())
+    asset.GetRootLayer().Save()
+    stage = Usd.Stage.CreateNew(str(tmp_path / "shot.usda"))
+    UsdGeom.SetStageUpAxis(stage, "Y")
+    for name, x in (("Left", -1.0), ("Right", 1.0)):
+        prim = stage.DefinePrim(f"/World/{name}")
+        prim.GetReferences().AddReference("./ball.usda")
+        prim.SetInstanceable(True)
+        UsdGeom.Xformable(prim).AddTranslateOp().Set((x, 0, 0))
+    cam = UsdGeom.Camera.Define(stage, "/Cam")
+    cam.CreateFocalLengthAttr(50.0)
+    cam.CreateHorizontalApertureAttr(36.0)
+    UsdGeom.Xformable(cam).AddTranslateOp().Set((0, 0, 4))
+    stage.GetRootLayer().Save()
+    res = render(str(tmp_path / "shot.usda"), settings=RenderSettings(width=32, height=16, spp=2, max_depth=2))
+    assert res.stats["camera"] == "/Cam"
+    alpha = res.aovs["alpha"][..., 0]
+    left, right = alpha[:, :16], alpha[:, 16:]
+    assert left.sum() > 20 and right.sum() > 20
+    assert abs(left.sum() - right.sum()) < 0.1 * left.sum()       # mirror images
+    assert alpha[:, 15:17].sum() == 0                               # the gap between the balls
+
+
+def test_corpus_asset_renders(tmp_path):
+    if not os.path.exists(CORPUS):
+        pytest.skip("usd-wg-assets corpus not available")
+    out = tmp_path / "corpus.exr"
+    with warnings.catch_warnings(record=True):
+        warnings.simplefilter("always")
+        rc = main(["render", CORPUS, "-o", str(out), "--res", "24x24", "--spp", "2", "--max-depth", "2",
+                   "--quiet", "--threads", "1"])
+    assert rc == 0
+    ch = read_exr(out)
+    assert ch["A"].sum() > 10 and np.isfinite(ch["R"]).all()
+
+
+def test_mesh_file_with_material_file_and_outputs(tmp_path, capsys):
+    import trimesh
+    mesh = trimesh.creation.icosphere(subdivisions=2)
+    obj = tmp_path / "ball.obj"
+    mesh.export(obj)
+    out, png, stats = tmp_path / "ball.exr", tmp_path / "ball.png", tmp_path / "stats.json"
+    rc = main(["render", str(obj), "-o", str(out), "--png", str(png), "--material", COPPER, "--res", "20x16",
+               "--spp", "4", "--max-depth", "3", "--threads", "2", "--stats", str(stats), "--quiet"])
+    assert rc == 0
+    ch = read_exr(out)
+    assert set(ch) == set(EXR_CHANNELS) and tuple(ch)[:4] == ("R", "G", "B", "A")
+    assert ch["R"].shape == (16, 20)
+    cover = ch["A"] > 0.99
+    assert cover.sum() > 30
+    # copper under a white dome: red above blue
+    assert ch["R"][cover].mean() > 1.2 * ch["B"][cover].mean()
+    # escaped rays see the default dome (white, radiance 1)
+    np.testing.assert_allclose(ch["R"][ch["A"] == 0], 1.0, rtol=1e-6)
+    import OpenImageIO as oiio
+    spec = oiio.ImageInput.open(str(png)).spec()
+    assert (spec.width, spec.height, spec.nchannels) == (20, 16, 3)
+    s = json.loads(stats.read_text())
+    assert s["resolution"] == [20, 16] and s["spp"] == 4 and s["rays_cast"] >= 20 * 16 * 4
+    assert s["seconds"] > 0 and s["paths_per_second"] > 0
+    assert not [p for p in os.listdir(tmp_path) if ".tmp" in p]
+
+
+def test_unconverted_material_gets_the_default_with_one_warning(tmp_path):
+    stage = Usd.Stage.CreateNew(str(tmp_path / "m.usda"))
+    from pxr import UsdShade
+    sph = UsdGeom.Sphere.Define(stage, "/World/S")
+    mat = UsdShade.Material.Define(stage, "/World/Looks/Plain")
+    UsdShade.MaterialBindingAPI.Apply(sph.GetPrim()).Bind(mat)
+    stage.GetRootLayer().Save()
+    with warnings.catch_warnings(record=True) as rec:
+        warnings.simplefilter("always")
+        res = render(str(tmp_path / "m.usda"), settings=RenderSettings(width=8, height=8, spp=1, max_depth=2))
+    mine = [w for w in rec if issubclass(w.category, RenderWarning)]
+    assert len(mine) == 1 and "/World/Looks/Plain" in str(mine[0].message)
+    assert res.aovs["alpha"].sum() > 5
+
+
+# ----------------------------------------------------------------------------------------------
+# bad input
+
+
+def _cli_fails(args, capsys, out):
+    rc = main(args)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2
+    assert len(err) == 1 and err[0].startswith("usdsmits render: ")
+    assert not os.path.exists(out)
+    assert not [p for p in os.listdir(os.path.dirname(out)) if ".tmp" in p]
+    return err[0]
+
+
+def test_bad_files_exit_2_without_output(tmp_path, capsys):
+    out = str(tmp_path / "o.exr")
+    junk = tmp_path / "junk.usda"
+    junk.write_text("#usda 1.0\nthis is not usd {{{\n")
+    assert "junk.usda" in _cli_fails(["render", str(junk), "-o", out, "--quiet"], capsys, out)
+    assert "missing.usda" in _cli_fails(["render", str(tmp_path / "missing.usda"), "-o", out, "--quiet"],
+                                        capsys, out)
+    empty = Usd.Stage.CreateNew(str(tmp_path / "empty.usda"))
+    UsdGeom.Xform.Define(empty, "/World")
+    empty.GetRootLayer().Save()
+    assert "no renderable geometry" in _cli_fails(["render", str(tmp_path / "empty.usda"), "-o", out, "--quiet"],
+                                                  capsys, out)
+    nan = _plane_stage(tmp_path / "nan.usda")
+    UsdGeom.Mesh(nan.GetPrimAtPath("/World/Plane")).GetPointsAttr().Set(
+        [(0, 0, 0), (1, 0, 0), (float("nan"), 0, 1), (0, 0, 1)])
+    nan.GetRootLayer().Save()
+    assert "NaN" in _cli_fails(["render", str(tmp_path / "nan.usda"), "-o", out, "--quiet"], capsys, out)
+    ok = _plane_stage(tmp_path / "ok.usda")
+    ok.GetRootLayer().Save()
+    assert "--res" in _cli_fails(["render", str(tmp_path / "ok.usda"), "-o", out, "--res", "12by8"], capsys, out)
+    assert "camera" in _cli_fails(["render", str(tmp_path / "ok.usda"), "-o", out, "--camera", "/Nope",
+                                   "--quiet", "--res", "4x4"], capsys, out)
+    nodir = str(tmp_path / "nodir" / "o.exr")
+    rc = main(["render", str(tmp_path / "ok.usda"), "-o", nodir, "--res", "4x4", "--quiet"])
+    assert rc == 2 and not os.path.exists(nodir)
+
+
+def test_degenerate_triangles_and_missing_dome_texture_warn_and_render(tmp_path, capsys):
+    stage = _plane_stage(tmp_path / "w.usda")
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/World/Plane"))
+    mesh.GetPointsAttr().Set([(-2, 0, -2), (2, 0, -2), (2, 0, 2), (-2, 0, 2), (5, 0, 5)])
+    mesh.GetFaceVertexCountsAttr().Set([4, 3])
+    mesh.GetFaceVertexIndicesAttr().Set([0, 3, 2, 1, 4, 4, 4])          # a zero-area triangle
+    dome = UsdLux.DomeLight.Define(stage, "/Sky")
+    dome.CreateTextureFileAttr(Sdf.AssetPath("./nowhere.exr"))
+    stage.GetRootLayer().Save()
+    with warnings.catch_warnings(record=True) as rec:
+        warnings.simplefilter("always")
+        res = render(str(tmp_path / "w.usda"), settings=RenderSettings(width=8, height=8, spp=2, max_depth=2))
+    cats = {w.category for w in rec}
+    assert SceneWarning in cats and LightWarning in cats
+    assert np.isfinite(res.aovs["beauty"]).all()
+    # the CLI prints each warning on one line and succeeds
+    out = tmp_path / "w.exr"
+    assert main(["render", str(tmp_path / "w.usda"), "-o", str(out), "--res", "8x8", "--spp", "1", "--quiet"]) == 0
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert any("degenerate" in ln for ln in err) and any("nowhere.exr" in ln for ln in err)
+    assert all(ln.startswith("usdsmits render: warning: ") for ln in err)

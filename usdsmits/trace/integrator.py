@@ -1,0 +1,870 @@
+"""Wavefront path tracing of a :class:`~usdsmits.trace.scene.Scene` (DESIGN.md section 7).
+
+The image is split into fixed batches of whole pixels (``batch_paths`` paths each, all samples of a
+pixel in the same batch); batches run on a thread pool (Embree and the numba kernels release the
+GIL; numba runs single-threaded inside each worker).  Within a batch all paths advance together,
+one segment at a time:
+
+1. closest hits with Embree (embreex), and the analytic area lights (UsdLux rect, disk, sphere) of
+   :mod:`usdsmits.trace.lights`, which are not scene triangles;
+2. **opacity**: a material's ``opacity`` with ``opacityThreshold > 0`` is a cutout (the surface is
+   absent where ``opacity < opacityThreshold``); with threshold 0 it is a presence probability (the
+   ray passes through with probability ``1 - opacity``).  Up to :data:`MAX_CROSSINGS` cut-out
+   surfaces are skipped per segment.  Shadow rays see the same presence as a transmittance factor
+   (scenes without cut-out materials use Embree's occlusion query directly);
+3. emission: ``emissiveColor`` of the hit surface (both faces; not light-sampled), area lights hit by
+   the ray and, for escaped rays, the dome and distant lights of non-zero angle (``radiance =
+   intensity * 2^exposure * color * texture``), all weighted by multiple importance sampling against
+   next-event estimation (power heuristic) unless the segment starts at the camera;
+4. next-event estimation: one light chosen uniformly, sampled with ``light.sample``, one shadow ray;
+5. the BSDF: the collapsed lobe set of the hit's material, evaluated and sampled by the evaluator's
+   numba kernels (:mod:`usdsmits.model.kernels`, the code behind :func:`usdsmits.eval_bsdf` and
+   :func:`usdsmits.sample_bsdf`).  Surfaces are two-sided: the lobe set's face normal is the
+   geometric normal (turned to the shading normal's side) and a ray arriving from behind sees the
+   back face (normals flipped, as ``lobes_from_params`` defines it);
+6. Russian roulette from segment ``rr_depth`` on (survival ``min(max(throughput), 0.95)``).
+
+``max_depth`` counts path segments as Mitsuba's ``max_depth`` does: 1 shows emitters and the dome
+only, 2 adds direct lighting, 3 one indirect bounce, and so on.
+
+``strategy``: ``"mis"`` (default) combines light and BSDF sampling; ``"nee"`` uses light sampling
+only for lights (BSDF-sampled rays that reach a light add nothing); ``"bsdf"`` uses BSDF sampling
+only (next-event estimation is kept for delta lights -- distant lights of angle 0 and treatAsPoint
+sphere lights -- which no BSDF sample can reach).  All three converge to the same image.
+
+**Materials** (:func:`material_shaders`): a Smits network (``outputs:smits:surface``) is read with
+:func:`usdsmits.usd.material.read_material`; other materials go through
+``usdsmits.converters.smits_graph_from_material`` when that module exists; otherwise, and for
+materials it returns None for, the default :data:`DEFAULT_MATERIAL` (gray 0.5, roughness 0.5,
+dielectric) with one :class:`RenderWarning` per material.  Unbound geometry gets the default
+silently.  Constant networks are collapsed **once** in the canonical tangent frame (normal +z,
+tangent +x, bitangent +y); each hit gets that lobe set with its frames rotated into the hit's world
+tangent frame (exact: collapse is rotation-equivariant).  Textured networks are evaluated per batch
+of hits (``ShadingPoints`` with st, position and frame; st derivatives 0, i.e. the finest MIP level)
+and collapsed per point.
+
+**Determinism**: every random number is a counter-based hash of (seed, pixel, sample, segment,
+dimension), so an image does not depend on the batch partition or the number of threads; per-pixel
+sums run over the samples in order, so the same command gives bit-identical files.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+import threading
+import time
+import warnings
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+
+import numba
+import numpy as np
+
+from usdsmits.errors import SmitsError
+from usdsmits.model import kernels
+from usdsmits.trace.film import Film
+
+__all__ = ["RenderWarning", "RenderSettings", "RenderResult", "MaterialShader", "material_shaders",
+           "DEFAULT_MATERIAL", "Integrator", "render", "MAX_CROSSINGS"]
+
+#: The material of geometry without a usable Smits material.
+DEFAULT_MATERIAL = dict(color=(0.5, 0.5, 0.5), roughness=0.5, metallic=0.0)
+#: Cut-out surfaces skipped per path segment (and per shadow ray).
+MAX_CROSSINGS = 16
+STRATEGIES = ("mis", "nee", "bsdf")
+
+_U1 = 1.0 - 2.0 ** -24          # largest float32 below 1
+_D_CROSS = 0                    # 0 .. MAX_CROSSINGS-1: presence decisions
+_D_LIGHT = MAX_CROSSINGS        # light choice, light sample (2)
+_D_BSDF = MAX_CROSSINGS + 3     # lobe choice, direction (2)
+_D_RR = MAX_CROSSINGS + 6
+_DIMS_PER_SEGMENT = MAX_CROSSINGS + 7   # random dimensions reserved per segment
+
+
+class RenderWarning(UserWarning):
+    """A material was replaced by the default, or a render setting was adjusted."""
+
+
+# ----------------------------------------------------------------------------------------------
+# numba helpers (nogil: the worker threads run them concurrently)
+
+_jit = dict(cache=True, nogil=True, error_model="numpy")
+
+
+@numba.njit(**_jit)
+def _mix64(x):
+    x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    x = (x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return x ^ (x >> np.uint64(31))
+
+
+@numba.njit(**_jit)
+def _uniform_kernel(key, pid, dim0, out):
+    k = out.shape[1]
+    for i in range(pid.size):
+        base = _mix64(pid[i] ^ key)
+        for j in range(k):
+            x = _mix64(base + np.uint64(dim0 + j) * np.uint64(0x9E3779B97F4A7C15))
+            v = np.float64(x >> np.uint64(11)) * (1.0 / 9007199254740992.0)
+            out[i, j] = min(v, _U1)
+
+
+def _uniform(key, pid, dim0, k):
+    out = np.empty((pid.size, k), np.float64)
+    _uniform_kernel(key, pid, np.int64(dim0), out)
+    return out
+
+
+@numba.njit(**_jit)
+def _surface_kernel(P, NR, TG, ST, tri, bu, bv, pos, nrm, ng, tan, bit, st):
+    for i in range(tri.size):
+        k = tri[i]
+        b1 = np.float64(bu[i])
+        b2 = np.float64(bv[i])
+        b0 = 1.0 - b1 - b2
+        e1x = P[k, 1, 0] - P[k, 0, 0]
+        e1y = P[k, 1, 1] - P[k, 0, 1]
+        e1z = P[k, 1, 2] - P[k, 0, 2]
+        e2x = P[k, 2, 0] - P[k, 0, 0]
+        e2y = P[k, 2, 1] - P[k, 0, 1]
+        e2z = P[k, 2, 2] - P[k, 0, 2]
+        gx = e1y * e2z - e1z * e2y
+        gy = e1z * e2x - e1x * e2z
+        gz = e1x * e2y - e1y * e2x
+        gl = math.sqrt(gx * gx + gy * gy + gz * gz)
+        gl = 1.0 / gl if gl > 0 else 0.0
+        gx *= gl
+        gy *= gl
+        gz *= gl
+        nx = b0 * NR[k, 0, 0] + b1 * NR[k, 1, 0] + b2 * NR[k, 2, 0]
+        ny = b0 * NR[k, 0, 1] + b1 * NR[k, 1, 1] + b2 * NR[k, 2, 1]
+        nz = b0 * NR[k, 0, 2] + b1 * NR[k, 1, 2] + b2 * NR[k, 2, 2]
+        nl = math.sqrt(nx * nx + ny * ny + nz * nz)
+        if nl < 1e-12:
+            nx, ny, nz = gx, gy, gz
+        else:
+            nx /= nl
+            ny /= nl
+            nz /= nl
+        if gx * nx + gy * ny + gz * nz < 0.0:
+            gx, gy, gz = -gx, -gy, -gz
+        for c in range(3):
+            pos[i, c] = b0 * P[k, 0, c] + b1 * P[k, 1, c] + b2 * P[k, 2, c]
+        for c in range(2):
+            st[i, c] = b0 * ST[k, 0, c] + b1 * ST[k, 1, c] + b2 * ST[k, 2, c]
+        tx = b0 * TG[k, 0, 0] + b1 * TG[k, 1, 0] + b2 * TG[k, 2, 0]
+        ty = b0 * TG[k, 0, 1] + b1 * TG[k, 1, 1] + b2 * TG[k, 2, 1]
+        tz = b0 * TG[k, 0, 2] + b1 * TG[k, 1, 2] + b2 * TG[k, 2, 2]
+        d = tx * nx + ty * ny + tz * nz
+        tx -= d * nx
+        ty -= d * ny
+        tz -= d * nz
+        tl = math.sqrt(tx * tx + ty * ty + tz * tz)
+        if tl < 1e-9:   # any perpendicular
+            if abs(nx) < 0.9:
+                tx, ty, tz = 0.0, nz, -ny       # x cross n
+            else:
+                tx, ty, tz = -nz, 0.0, nx       # y cross n
+            tl = math.sqrt(tx * tx + ty * ty + tz * tz)
+        tx /= tl
+        ty /= tl
+        tz /= tl
+        sg = -1.0 if TG[k, 0, 3] < 0 else 1.0
+        nrm[i, 0] = nx
+        nrm[i, 1] = ny
+        nrm[i, 2] = nz
+        ng[i, 0] = gx
+        ng[i, 1] = gy
+        ng[i, 2] = gz
+        tan[i, 0] = tx
+        tan[i, 1] = ty
+        tan[i, 2] = tz
+        bit[i, 0] = sg * (ny * tz - nz * ty)
+        bit[i, 1] = sg * (nz * tx - nx * tz)
+        bit[i, 2] = sg * (nx * ty - ny * tx)
+
+
+@numba.njit(**_jit)
+def _fill_frames(F0, frame_rows, F, n, t, b, ng):
+    """Per-hit field array from a canonical-frame one: copy, then rotate every frame into the hit's
+    (t, b, n) and put the geometric normal in the face rows."""
+    rows = F0.shape[0]
+    m = n.shape[0]
+    for r in range(rows):
+        v = F0[r]
+        for i in range(m):
+            F[r, i] = v
+    for c in range(3):
+        for i in range(m):
+            F[c, i] = ng[i, c]
+    for q in range(frame_rows.size):
+        fr = frame_rows[q]
+        for off in range(0, 6, 3):
+            lx = F0[fr + off]
+            ly = F0[fr + off + 1]
+            lz = F0[fr + off + 2]
+            for c in range(3):
+                for i in range(m):
+                    F[fr + off + c, i] = lx * t[i, c] + ly * b[i, c] + lz * n[i, c]
+
+
+# ----------------------------------------------------------------------------------------------
+# materials
+
+@dataclass
+class _Shade:
+    args: tuple                      # kernel arguments (F, slot_row, slot_frame, tables...)
+    emission: np.ndarray | None      # (m, 3) or None when black
+    presence: np.ndarray | None      # (m,) in [0, 1], None when fully present
+
+
+def _presence(opacity, threshold):
+    op = np.asarray(opacity, np.float64)
+    if threshold > 0.0:
+        return (op >= threshold).astype(np.float64)
+    return np.clip(op, 0.0, 1.0)
+
+
+class MaterialShader:
+    """The shading of one material: a Smits :class:`~usdsmits.usd.material.MaterialGraph` (constant or
+    textured) or a :class:`usdsmits.Stack` of constants."""
+
+    def __init__(self, name, graph=None, stack=None):
+        from usdsmits.patterns import ShadingPoints
+
+        self.name = name
+        self.graph = graph
+        self.compiled = None
+        self._lock = threading.Lock()
+        if graph is not None and not graph.is_constant():
+            self.compiled = graph.compile()
+            self.constant = False
+            self.has_cutout = True      # cannot know before evaluating
+            self.has_emission = True
+            return
+        if stack is None:
+            pt = ShadingPoints(st=np.zeros((1, 2)))
+            stack = graph.compile().evaluate(pt)
+        self.constant = True
+        lobes = stack.collapse()                       # normal +z, tangent +x, face normal +z
+        self.F0 = np.ascontiguousarray(lobes.F[:, 0])
+        self.slot_row = lobes.slot_row
+        self.slot_frame = lobes.slot_frame
+        self.tables = (lobes.norm_table, lobes.fresnel_table, lobes.aniso_table)
+        self.frame_rows = np.unique(lobes.slot_frame[lobes.slot_frame >= 0]).astype(np.int64)
+        em = np.asarray(lobes.emission, np.float64).reshape(-1, 3)[0]
+        self.emission = em if np.any(em > 0) else None
+        self.has_emission = self.emission is not None
+        pres = float(_presence(np.asarray(stack.opacity).reshape(-1)[0], float(stack.opacity_threshold)))
+        self.presence = None if pres >= 1.0 else pres
+        self.has_cutout = self.presence is not None
+
+    @classmethod
+    def default(cls, name="<default material>"):
+        from usdsmits.model.layering import Layer, Stack
+        from usdsmits.model.params import SmitsParams
+
+        return cls(name, stack=Stack([Layer(SmitsParams(**DEFAULT_MATERIAL))]))
+
+    def shade(self, g, idx) -> _Shade:
+        """Lobe sets at hits ``idx`` of the geometry dict ``g`` (position, normal, ng, tangent,
+        bitangent, st)."""
+        m = idx.size
+        n, t, b, ng = g["normal"][idx], g["tangent"][idx], g["bitangent"][idx], g["ng"][idx]
+        if self.constant:
+            F = np.empty((self.F0.size, m), self.F0.dtype)
+            _fill_frames(self.F0, self.frame_rows, F, n, t, b, ng)
+            em = None if self.emission is None else np.broadcast_to(self.emission, (m, 3))
+            pr = None if self.presence is None else np.full(m, self.presence)
+            return _Shade((F, self.slot_row, self.slot_frame) + self.tables, em, pr)
+        from usdsmits.patterns import ShadingPoints
+
+        pts = ShadingPoints(st=g["st"][idx], position=g["position"][idx], normal=n, tangent=t, bitangent=b)
+        with self._lock:    # pattern objects (texture caches) are shared by the workers
+            stack = self.compiled.evaluate(pts)
+        lobes = stack.collapse(normal=n, tangent=t, face_normal=ng)
+        em = np.broadcast_to(np.asarray(lobes.emission, np.float64).reshape(-1, 3), (m, 3))
+        em = em if np.any(em > 0) else None
+        pr = np.broadcast_to(_presence(np.asarray(stack.opacity).reshape(-1), float(stack.opacity_threshold)), (m,))
+        pr = None if np.all(pr >= 1.0) else np.ascontiguousarray(pr)
+        return _Shade(lobes.kernel_args(), em, pr)
+
+
+def material_shaders(scene, stage=None, material_file=None, warn=True):
+    """One :class:`MaterialShader` per entry of ``scene.materials`` plus one (last) for unbound
+    geometry (``material == -1``).
+
+    ``material_file``: a USD file whose first Smits material replaces every binding (the
+    ``--material`` option for mesh files).
+    """
+    from usdsmits.usd.material import read_material, smits_materials
+
+    default = None
+
+    def get_default():
+        nonlocal default
+        if default is None:
+            default = MaterialShader.default()
+        return default
+
+    if material_file is not None:
+        from pxr import Usd
+        src = os.fspath(material_file)
+        if not os.path.exists(src):
+            raise SmitsError(f"{src}: no such file")
+        try:
+            mstage = Usd.Stage.Open(src)
+        except Exception as exc:
+            msg = str(exc).strip().splitlines()[-1] if str(exc).strip() else type(exc).__name__
+            raise SmitsError(f"{src}: cannot open as USD ({msg})") from None
+        prims = smits_materials(mstage)
+        if not prims:
+            raise SmitsError(f"{src}: no Smits material (a Material with outputs:smits:surface)")
+        shader = MaterialShader(str(prims[0].GetPath()), graph=read_material(prims[0]))
+        return [shader] * (len(scene.materials) + 1)
+
+    try:
+        from usdsmits.converters import smits_graph_from_material as convert
+    except ImportError:
+        convert = None
+    out = []
+    for name in scene.materials:
+        graph = None
+        prim = stage.GetPrimAtPath(name) if stage is not None else None
+        if prim and prim.GetAttribute("outputs:smits:surface"):
+            graph = read_material(prim)
+        elif prim and convert is not None:
+            graph = convert(prim)
+        if graph is None:
+            if warn:
+                why = ("mesh-file materials are not converted (use --material)" if stage is None else
+                       "no Smits network" + ("" if convert is not None else " and no converter available"))
+                warnings.warn(f"{scene.source}: material {name}: {why}; using the default gray material",
+                              RenderWarning, stacklevel=2)
+            out.append(get_default())
+        else:
+            out.append(MaterialShader(name, graph=graph))
+    out.append(get_default())
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# the integrator
+
+@dataclass
+class RenderSettings:
+    width: int = 256
+    height: int = 256
+    spp: int = 16
+    max_depth: int = 5
+    seed: int = 0
+    threads: int = 1
+    strategy: str = "mis"
+    rr_depth: int = 4
+    batch_paths: int = 1 << 15
+
+    def check(self):
+        for name in ("width", "height", "spp", "max_depth", "threads", "batch_paths"):
+            v = getattr(self, name)
+            if int(v) != v or v < 1:
+                raise SmitsError(f"{name}: must be a positive integer, got {v!r}")
+        if self.strategy not in STRATEGIES:
+            raise SmitsError(f"strategy: one of {', '.join(STRATEGIES)}, got {self.strategy!r}")
+        if self.rr_depth < 1:
+            raise SmitsError(f"rr_depth: must be at least 1, got {self.rr_depth}")
+
+
+@dataclass
+class RenderResult:
+    aovs: dict
+    stats: dict = field(default_factory=dict)
+
+
+class _Counters:
+    def __init__(self):
+        self.rays = 0
+        self.shadow_rays = 0
+        self.embree_s = 0.0
+
+
+class Integrator:
+    """Path tracer over ``scene`` lit by ``lights`` seen through ``camera`` (see the module text)."""
+
+    def __init__(self, scene, lights, shaders, camera, settings: RenderSettings):
+        from embreex import rtcore_scene
+        from embreex.mesh_construction import TriangleMesh
+
+        settings.check()
+        self.scene = scene
+        self.lights = list(lights)
+        self.shaders = list(shaders)
+        if len(self.shaders) != len(scene.materials) + 1:
+            raise SmitsError(f"shaders: expected {len(scene.materials) + 1} (one per material plus the "
+                             f"default), got {len(self.shaders)}")
+        self.camera = camera
+        self.s = settings
+        self._embree = rtcore_scene.EmbreeScene()
+        self._P = np.ascontiguousarray(scene.positions, np.float32)
+        self._mesh = TriangleMesh(self._embree, self._P)
+        self._N = np.ascontiguousarray(scene.normals, np.float32)
+        self._T = np.ascontiguousarray(scene.tangents, np.float32)
+        self._ST = np.ascontiguousarray(scene.st, np.float32)
+        self._mat = np.where(scene.material < 0, len(self.shaders) - 1, scene.material).astype(np.int32)
+        b = np.asarray(scene.bounds, np.float64)
+        scale = max(float(np.linalg.norm(b[1] - b[0])), float(np.max(np.abs(b))), 1e-6)
+        self.eps = 2e-5 * scale
+        self.cutouts = any(sh.has_cutout for sh in self.shaders)
+        self.area_lights = [lt for lt in self.lights if lt.is_area]
+        self.infinite = [lt for lt in self.lights if lt.is_infinite and not lt.is_delta]
+        self.sampled = (self.lights if settings.strategy != "bsdf" else [lt for lt in self.lights if lt.is_delta])
+        self.key = np.uint64(int(_mix_py(int(settings.seed) & 0xFFFFFFFFFFFFFFFF)))
+
+    # -- ray queries
+    def _intersect(self, o, d, c):
+        t0 = time.perf_counter()
+        res = self._embree.run(o, d, output=1)
+        c.embree_s += time.perf_counter() - t0
+        c.rays += len(o)
+        geom = np.asarray(res["geomID"])
+        tri = np.where(geom < 0, -1, np.asarray(res["primID"])).astype(np.int64)
+        t = np.where(geom < 0, np.inf, np.asarray(res["tfar"], np.float64))
+        return tri, t, np.asarray(res["u"], np.float32), np.asarray(res["v"], np.float32)
+
+    def _occluded(self, o, d, tmax, c):
+        t0 = time.perf_counter()
+        res = self._embree.run(o, d, dists=np.ascontiguousarray(tmax, np.float32), query="OCCLUDED")
+        c.embree_s += time.perf_counter() - t0
+        c.shadow_rays += len(o)
+        return np.asarray(res) >= 0
+
+    def _geometry(self, tri, u, v):
+        m = tri.size
+        g = {k: np.empty((m, 3), np.float64) for k in ("position", "normal", "ng", "tangent", "bitangent")}
+        g["st"] = np.empty((m, 2), np.float64)
+        _surface_kernel(self._P, self._N, self._T, self._ST, tri, u, v, g["position"], g["normal"], g["ng"],
+                        g["tangent"], g["bitangent"], g["st"])
+        g["material"] = self._mat[tri]
+        return g
+
+    def _groups(self, mats):
+        order = np.argsort(mats, kind="stable")
+        sm = mats[order]
+        cuts = np.flatnonzero(np.diff(sm)) + 1
+        return [(int(sm[s[0]]), s) for s in np.split(order, cuts) if s.size]
+
+    def _transmittance(self, o, d, tmax, c):
+        """Shadow-ray transmittance (m,) through cut-out surfaces (1 = unblocked)."""
+        if not self.cutouts:
+            return (~self._occluded(o, d, tmax, c)).astype(np.float64)
+        m = len(o)
+        tr = np.ones(m)
+        live = np.arange(m)
+        o = o.copy()
+        left = np.asarray(tmax, np.float64).copy()
+        for _ in range(MAX_CROSSINGS):
+            if live.size == 0:
+                break
+            tri, t, u, v = self._intersect(o[live], d[live], c)
+            c.rays -= live.size
+            c.shadow_rays += live.size
+            hit = (tri >= 0) & (t < left[live])
+            live = live[hit]
+            if live.size == 0:
+                break
+            g = self._geometry(tri[hit], u[hit], v[hit])
+            pres = np.ones(live.size)
+            for mi, sel in self._groups(g["material"]):
+                sh = self.shaders[mi]
+                if not sh.has_cutout:
+                    continue
+                s = sh.shade(g, sel)
+                if s.presence is not None:
+                    pres[sel] = s.presence
+            tr[live] *= 1.0 - pres
+            keep = tr[live] > 0
+            live = live[keep]
+            p = g["position"][keep]
+            sgn = np.sign(np.sum(d[live] * g["ng"][keep], axis=1, keepdims=True))
+            newo = p + g["ng"][keep] * sgn * self.eps
+            left[live] -= np.linalg.norm(newo - o[live], axis=1)
+            o[live] = newo.astype(np.float32)
+        if live.size:
+            tr[live] = 0.0
+        return tr
+
+    # -- MIS
+    def _w_light_hit(self, pdf_light_sa, pdf_bsdf, from_camera):
+        """Weight of a BSDF-sampled ray that reached a light (light sampled with solid-angle pdf)."""
+        if self.s.strategy == "bsdf":
+            return np.ones_like(pdf_bsdf)
+        if self.s.strategy == "nee":
+            return np.where(from_camera, 1.0, 0.0)
+        pl = pdf_light_sa / len(self.sampled)
+        pb2 = pdf_bsdf * pdf_bsdf
+        w = np.divide(pb2, pb2 + pl * pl, out=np.ones_like(pb2), where=(pb2 + pl * pl) > 0)
+        return np.where(from_camera, 1.0, w)
+
+    # -- one batch of whole pixels
+    def trace_batch(self, p0, p1):
+        s = self.s
+        spp = s.spp
+        c = _Counters()
+        npix = p1 - p0
+        n = npix * spp
+        slot = np.arange(n)
+        pix = p0 + slot // spp
+        pid = (pix.astype(np.uint64) * np.uint64(spp) + (slot % spp).astype(np.uint64))
+        W, H = s.width, s.height
+        jit = _uniform(self.key, pid, 0, 2)
+        o, d = self.camera.rays((pix % W) + jit[:, 0], (pix // W) + jit[:, 1], W, H)
+        radiance = np.zeros((n, 3))
+        alpha = np.zeros(n)
+        albedo = np.zeros((n, 3))
+        normal = np.zeros((n, 3))
+        depth = np.full(n, np.inf)
+        beta = np.ones((n, 3))
+        pdf_prev = np.zeros(n)          # 0: the segment starts at the camera (no MIS)
+        p_prev = np.zeros((n, 3))
+        fwd = self.camera.forward
+        for seg in range(s.max_depth):
+            if slot.size == 0:
+                break
+            dim = 2 + seg * _DIMS_PER_SEGMENT
+            last = seg + 1 >= s.max_depth
+            from_camera = pdf_prev == 0.0
+            # -- closest hit, skipping cut-out surfaces
+            m = slot.size
+            hit_tri = np.full(m, -1, np.int64)
+            hit_t = np.full(m, np.inf)
+            hit_g = None
+            shades = []                 # (material index, positions in the active set, _Shade)
+            pending = np.arange(m)
+            oo = o.copy()
+            travelled = np.zeros(m)
+            parts = []
+            for cross in range(MAX_CROSSINGS):
+                if pending.size == 0:
+                    break
+                tri, t, u, v = self._intersect(oo[pending], d[pending], c)
+                h = tri >= 0
+                hit_t[pending[~h]] = np.inf
+                hp = pending[h]
+                if hp.size == 0:
+                    break
+                g = self._geometry(tri[h], u[h], v[h])
+                keep = np.ones(hp.size, bool)
+                local = []
+                for mi, sel in self._groups(g["material"]):
+                    sh = self.shaders[mi]
+                    sd = sh.shade(g, sel)
+                    if sd.presence is not None:
+                        r = _uniform(self.key, pid[slot[hp[sel]]], dim + _D_CROSS + cross, 1)[:, 0]
+                        gone = r >= sd.presence
+                        keep[sel[gone]] = False
+                    local.append((mi, sel, sd))
+                hit_t[hp] = travelled[hp] + t[h]
+                hit_tri[hp] = tri[h]
+                parts.append((hp, g, keep, local))
+                # rays through cut-outs continue from just beyond the surface
+                gone = ~keep
+                if not gone.any() or cross == MAX_CROSSINGS - 1:
+                    if gone.any():
+                        hit_tri[hp[gone]] = -1   # gave up: treat as escaped
+                        hit_t[hp[gone]] = np.inf
+                    break
+                gp = hp[gone]
+                ngv = g["ng"][gone]
+                sgn = np.sign(np.sum(d[gp] * ngv, axis=1, keepdims=True))
+                newo = g["position"][gone] + ngv * sgn * self.eps
+                travelled[gp] += np.linalg.norm(newo - oo[gp], axis=1)
+                oo[gp] = newo.astype(np.float32)
+                hit_tri[gp] = -1
+                hit_t[gp] = np.inf
+                pending = gp
+            # -- area lights (analytic), nearer than the surface
+            light_t = np.full(m, np.inf)
+            light_k = np.full(m, -1)
+            if self.area_lights:
+                d64 = d.astype(np.float64)
+                o64 = o.astype(np.float64)
+                for k, lt in enumerate(self.area_lights):
+                    tl = lt.intersect(o64, d64)
+                    nearer = (tl < light_t) & (tl < hit_t)
+                    light_t[nearer] = tl[nearer]
+                    light_k[nearer] = k
+            on_light = light_k >= 0
+            escaped = (hit_tri < 0) & ~on_light
+            # -- emitters reached by this segment
+            if on_light.any():
+                idx = np.flatnonzero(on_light)
+                for k in np.unique(light_k[idx]):
+                    sel = idx[light_k[idx] == k]
+                    lt = self.area_lights[k]
+                    dd = d[sel].astype(np.float64)
+                    le = lt.radiance(dd)
+                    w = self._w_light_hit(lt.pdf(p_prev[sel], dd), pdf_prev[sel], from_camera[sel])
+                    radiance[slot[sel]] += beta[sel] * le * w[:, None]
+                if seg == 0:
+                    alpha[slot[idx]] = 1.0
+            if escaped.any() and self.infinite:
+                idx = np.flatnonzero(escaped)
+                dd = d[idx].astype(np.float64)
+                for lt in self.infinite:
+                    le = lt.radiance(dd)
+                    w = self._w_light_hit(lt.pdf(p_prev[idx], dd), pdf_prev[idx], from_camera[idx])
+                    radiance[slot[idx]] += beta[idx] * le * w[:, None]
+            # -- shading of the surviving hits
+            nxt = []
+            for hp, g, keep, local in parts:
+                for mi, sel, sd in local:
+                    ok = keep[sel] & (hit_tri[hp[sel]] >= 0) & ~on_light[hp[sel]]
+                    if not ok.any():
+                        continue
+                    rows = sel[ok]              # rows of g
+                    act = hp[rows]              # positions in the active set
+                    if not ok.all():
+                        sd = _subset(sd, ok)
+                    nxt.append(self._shade_hits(seg, dim, last, act, rows, g, sd, slot, pid, o, d, beta,
+                                                radiance, alpha, albedo, normal, depth, fwd, c))
+            nxt = [x for x in nxt if x is not None and x[0].size]
+            if not nxt:
+                slot = slot[:0]
+                break
+            act = np.concatenate([x[0] for x in nxt])
+            slot = slot[act]
+            o = np.concatenate([x[1] for x in nxt])
+            d = np.concatenate([x[2] for x in nxt])
+            beta = np.concatenate([x[3] for x in nxt])
+            pdf_prev = np.concatenate([x[4] for x in nxt])
+            p_prev = np.concatenate([x[5] for x in nxt])
+        # per-pixel means over the samples in order (deterministic)
+        sh = (npix, spp)
+        hits = np.isfinite(depth).reshape(sh)
+        nh = hits.sum(axis=1)
+        dsum = np.where(hits, depth.reshape(sh), 0.0).sum(axis=1)
+        values = dict(
+            beauty=radiance.reshape(npix, spp, 3).sum(axis=1) / spp,
+            alpha=alpha.reshape(sh).sum(axis=1) / spp,
+            albedo=albedo.reshape(npix, spp, 3).sum(axis=1) / spp,
+            normal=normal.reshape(npix, spp, 3).sum(axis=1) / spp,
+            depth=np.where(nh > 0, dsum / np.maximum(nh, 1), np.inf))
+        return values, c
+
+    def _shade_hits(self, seg, dim, last, act, rows, g, sd, slot, pid, o, d, beta, radiance, alpha, albedo,
+                    normal, depth, fwd, c):
+        s = self.s
+        sl = slot[act]
+        dd = d[act].astype(np.float64)
+        p = g["position"][rows]
+        n = g["normal"][rows]
+        ng = g["ng"][rows]
+        b = beta[act]
+        if seg == 0:
+            alpha[sl] = 1.0
+            normal[sl] = n
+            depth[sl] = np.sum((p - self.camera.position) * fwd, axis=1)
+        if sd.emission is not None:
+            radiance[sl] += b * sd.emission
+        if last:
+            return None
+        F = sd.args[0]
+        dt = F.dtype
+        m = act.size
+        wo = -dd
+        wox, woy, woz = (np.ascontiguousarray(wo[:, k], dt) for k in range(3))
+        pids = pid[sl]
+        # -- next-event estimation
+        if self.sampled:
+            nl = len(self.sampled)
+            ur = _uniform(self.key, pids, dim + _D_LIGHT, 3)
+            choice = np.minimum((ur[:, 0] * nl).astype(np.int64), nl - 1)
+            wi = np.zeros((m, 3))
+            le = np.zeros((m, 3))
+            dist = np.full(m, np.inf)
+            lpdf = np.zeros(m)
+            delta = np.zeros(m, bool)
+            for k in np.unique(choice):
+                sel = np.flatnonzero(choice == k)
+                lt = self.sampled[k]
+                w_, l_, d_, p_ = lt.sample(p[sel], ur[sel, 1:3])
+                wi[sel], le[sel], dist[sel], lpdf[sel] = w_, l_, d_, p_
+                delta[sel] = lt.is_delta
+            good = (lpdf > 0) & np.any(le > 0, axis=1)
+            if good.any():
+                # evaluate at every point (cheaper than gathering a per-point field array); unlit
+                # samples are masked out afterwards
+                gi = np.flatnonzero(good)
+                wix, wiy, wiz = (np.ascontiguousarray(wi[:, k], dt) for k in range(3))
+                f = np.empty((4, m), dt)
+                kernels.eval_pdf_chunked(*sd.args, wox, woy, woz, wix, wiy, wiz, f[0], f[1], f[2], f[3],
+                                         s.strategy == "mis")
+                f = f[:, gi]
+                fr = f[:3].T.astype(np.float64)
+                pl = lpdf[gi]
+                dl = delta[gi]
+                inv = np.where(dl, 1.0, 1.0 / np.where(dl, 1.0, pl)) * nl
+                if s.strategy == "mis":
+                    pls = np.where(dl, 0.0, pl / nl)
+                    pb = f[3].astype(np.float64)
+                    wmis = np.where(dl, 1.0, pls * pls / np.maximum(pls * pls + pb * pb, 1e-300))
+                else:
+                    wmis = 1.0
+                contrib = b[gi] * fr * le[gi] * (inv * wmis)[:, None]
+                live = np.any(contrib > 0, axis=1)
+                if live.any():
+                    gl = gi[live]
+                    wl = wi[gl]
+                    sgn = np.sign(np.sum(wl * ng[gl], axis=1, keepdims=True))
+                    so = p[gl] + ng[gl] * sgn * self.eps
+                    tmax = np.where(np.isfinite(dist[gl]), dist[gl] * (1.0 - 1e-4) - self.eps, 1e30)
+                    vis = self._transmittance(np.ascontiguousarray(so, np.float32),
+                                              np.ascontiguousarray(wl, np.float32), tmax, c)
+                    radiance[sl[gl]] += contrib[live] * vis[:, None]
+        # -- BSDF sample
+        ub = _uniform(self.key, pids, dim + _D_BSDF, 3)
+        u0, u1, u2 = (np.ascontiguousarray(ub[:, k], dt) for k in range(3))
+        wi3 = np.empty((3, m), dt)
+        wt = np.empty((3, m), dt)
+        pdf = np.empty(m, dt)
+        lobe = np.empty(m, np.int32)
+        kernels.sample_points(*sd.args, wox, woy, woz, u0, u1, u2, wi3[0], wi3[1], wi3[2], wt[0], wt[1], wt[2],
+                              pdf, lobe)
+        weight = wt.T.astype(np.float64)
+        if seg == 0:
+            albedo[sl] = np.where(np.isfinite(weight), weight, 0.0)
+        nb = b * weight
+        pdf64 = pdf.astype(np.float64)
+        ok = (pdf64 > 0) & (lobe >= 0) & np.all(np.isfinite(nb), axis=1) & np.any(nb > 0, axis=1)
+        if seg + 1 >= s.rr_depth:
+            q = np.minimum(np.max(nb, axis=1), 0.95)
+            ur = _uniform(self.key, pids, dim + _D_RR, 1)[:, 0]
+            survive = ur < q
+            nb = nb / np.where(survive, q, 1.0)[:, None]
+            ok &= survive
+        k = np.flatnonzero(ok)
+        wi_new = wi3.T[k].astype(np.float64)
+        wi_new /= np.linalg.norm(wi_new, axis=1, keepdims=True)
+        sgn = np.sign(np.sum(wi_new * ng[k], axis=1, keepdims=True))
+        no = p[k] + ng[k] * sgn * self.eps
+        return (act[k], np.ascontiguousarray(no, np.float32), np.ascontiguousarray(wi_new, np.float32),
+                nb[k], pdf64[k], p[k])
+
+    # -- the whole image
+    def render(self, progress=False) -> RenderResult:
+        s = self.s
+        npx = s.width * s.height
+        per = max(1, s.batch_paths // s.spp)
+        batches = [(a, min(npx, a + per)) for a in range(0, npx, per)]
+        film = Film(s.width, s.height)
+        totals = _Counters()
+        lock = threading.Lock()
+        bar = None
+        if progress:
+            from tqdm import tqdm
+            bar = tqdm(total=npx * s.spp, unit="path", unit_scale=True, file=sys.stderr, leave=False,
+                       desc="render")
+
+        def work(rng):
+            numba.set_num_threads(1)
+            values, c = self.trace_batch(*rng)
+            film.put(rng[0], rng[1], values)
+            with lock:
+                totals.rays += c.rays
+                totals.shadow_rays += c.shadow_rays
+                totals.embree_s += c.embree_s
+                if bar is not None:
+                    bar.update((rng[1] - rng[0]) * s.spp)
+
+        t0 = time.perf_counter()
+        try:
+            with ThreadPoolExecutor(max_workers=s.threads) as pool:
+                for fut in [pool.submit(work, b) for b in batches]:
+                    fut.result()
+        finally:
+            if bar is not None:
+                bar.close()
+        seconds = time.perf_counter() - t0
+        paths = npx * s.spp
+        stats = dict(resolution=[s.width, s.height], spp=s.spp, max_depth=s.max_depth, threads=s.threads,
+                     strategy=s.strategy, seed=s.seed, triangles=int(self.scene.triangle_count),
+                     lights=len(self.lights), paths=paths, rays_cast=totals.rays + totals.shadow_rays,
+                     camera_and_bounce_rays=totals.rays, shadow_rays=totals.shadow_rays,
+                     seconds=round(seconds, 4), paths_per_second=paths / seconds if seconds > 0 else None,
+                     embree_seconds=round(totals.embree_s, 4),
+                     embree_fraction=totals.embree_s / (seconds * s.threads) if seconds > 0 else None)
+        return RenderResult(film.aovs(), stats)
+
+
+def _subset_args(args, idx):
+    F = args[0]
+    return (np.ascontiguousarray(F[:, idx]),) + tuple(args[1:])
+
+
+def _subset(sd: _Shade, ok):
+    idx = np.flatnonzero(ok)
+    args = _subset_args(sd.args, idx) if sd.args[0].shape[1] > 1 else sd.args
+    em = None if sd.emission is None else sd.emission[idx]
+    pr = None if sd.presence is None else sd.presence[idx]
+    return _Shade(args, em, pr)
+
+
+def _mix_py(x):
+    mask = 0xFFFFFFFFFFFFFFFF
+    x &= mask
+    x = ((x ^ (x >> 30)) * 0xBF58476D1CE4E5B9) & mask
+    x = ((x ^ (x >> 27)) * 0x94D049BB133111EB) & mask
+    return x ^ (x >> 31)
+
+
+# ----------------------------------------------------------------------------------------------
+# from files
+
+def render(path, *, material=None, camera=None, settings: RenderSettings | None = None, progress=False):
+    """Load ``path`` (USD or a mesh file), its lights, materials and camera, and render it.
+
+    ``material``: a Smits material file bound to everything (mesh files).  ``camera``: a camera prim
+    path or name; default the stage's first camera, else :func:`~usdsmits.trace.camera.framing_camera`.
+    Lights: the stage's UsdLux lights; a stage without any light (and a mesh file) gets
+    :func:`~usdsmits.trace.lights.default_dome` (white, radiance 1).
+    """
+    from usdsmits.trace.camera import find_camera, framing_camera
+    from usdsmits.trace.lights import default_dome, load_lights
+    from usdsmits.trace.scene import load_scene
+
+    settings = settings or RenderSettings()
+    settings.check()
+    src = os.fspath(path)
+    ext = os.path.splitext(src)[1].lower()
+    is_usd = ext in (".usd", ".usda", ".usdc", ".usdz")
+    stage = None
+    up = "Y"
+    if is_usd:
+        from pxr import Usd, UsdGeom
+        if not os.path.exists(src):
+            raise SmitsError(f"{src}: no such file")
+        try:
+            stage = Usd.Stage.Open(src)
+        except Exception as exc:
+            msg = str(exc).strip().splitlines()[-1] if str(exc).strip() else type(exc).__name__
+            raise SmitsError(f"{src}: cannot open as USD ({msg})") from None
+        from usdsmits.trace.scene import load_usd_scene
+        scene = load_usd_scene(stage)
+        scene.source = src
+        lights = load_lights(stage, add_default_dome=False)
+        up = str(UsdGeom.GetStageUpAxis(stage))
+    else:
+        scene = load_scene(src)
+        lights = []
+    if not lights:
+        lights = [default_dome()]
+    shaders = material_shaders(scene, stage, material_file=material)
+    cam = find_camera(scene, camera, src)
+    if cam is None:
+        cam = framing_camera(scene.bounds, settings.width, settings.height, up)
+    integ = Integrator(scene, lights, shaders, cam, settings)
+    result = integ.render(progress=progress)
+    result.stats["file"] = src
+    result.stats["camera"] = cam.path
+    return result
