@@ -8,6 +8,8 @@ Verbs available now:
   env     print the shell lines that make usdview and other pxr processes load the plugin
   inspect list the Smits materials of a USD file (layers, inputs, collapsed lobe energies)
   validate  UsdValidation plus the usdsmits checks (exit 1 when errors are found)
+  render  path-trace a USD stage or mesh file to EXR (+ PNG, AOVs, stats)
+  convert convert materials to and from UsdPreviewSurface and MaterialX, with a report
 """
 
 from __future__ import annotations
@@ -112,6 +114,12 @@ def build_parser():
     from usdsmits.cli.inspect_validate import add_parsers
 
     add_parsers(sub)
+    from usdsmits.cli.render import add_parsers as add_render_parser
+
+    add_render_parser(sub)
+    from usdsmits.cli.convert import add_parsers as add_convert_parser
+
+    add_convert_parser(sub)
     return ap
 
 

@@ -328,6 +328,7 @@ def validate_stage(path) -> list[Finding]:
     stage = open_stage(path)
     root = stage.GetRootLayer()
     root_file = root.realPath or root.identifier
+    _register_mtlx_ids(stage)
     findings = _usd_validation(stage, root_file)
 
     materials = smits_materials(stage)
@@ -355,6 +356,30 @@ def validate_stage(path) -> list[Finding]:
                 findings.append(Finding("error", _file_of(prim), str(prim.GetPath()), "inputs:file",
                                         f"texture file {authored} not found", "missing-texture"))
     return findings
+
+
+def _register_mtlx_ids(stage):
+    """MaterialX node ids (``ND_*``) used on the stage, added to Sdr from MaterialX's nodedefs (usd-core
+    has no usdMtlx); ids that are no MaterialX nodedef stay unknown, so UsdValidation reports them."""
+    from pxr import Usd, UsdShade
+
+    ids = set()
+    for prim in stage.Traverse(Usd.TraverseInstanceProxies()):
+        if prim.IsA(UsdShade.Shader):
+            ident = UsdShade.Shader(prim).GetShaderId()
+            if ident and ident.startswith("ND_"):
+                ids.add(str(ident))
+    if not ids:
+        return
+    try:
+        from usdsmits.converters.mtlx_sdr import register_mtlx_nodes
+    except ImportError:  # a source checkout without the installed package layout
+        return
+    for ident in sorted(ids):
+        try:
+            register_mtlx_nodes([ident])
+        except SmitsError:
+            pass
 
 
 def _terminal_checks(prim):
