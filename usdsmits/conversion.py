@@ -44,7 +44,7 @@ MAX_BAKE_RESOLUTION = 2048
 #: Smallest texel grid (per side) for textured materials.
 MIN_BAKE_RESOLUTION = 16
 #: Texels whose fit errors are measured for a textured material (evenly spread over the grid).
-ERROR_TEXELS = 4
+ERROR_TEXELS = 64
 MTLX_MODELS = {"open_pbr": "open_pbr_surface", "standard_surface": "standard_surface"}
 TARGETS = ("preview", "mtlx")
 
@@ -341,7 +341,7 @@ def _to_smits(src: _Source, material_path: str, file: str, baker: _Baker):
             stack, dropped = fit.preview_to_smits(params, exact=False)
             src.graph = _stack_to_graph(stack, material_path, file)
             _add_normal(src.graph, rec)
-            report.errors = fit.conversion_errors(params, stack, exact=False)
+            report.errors = _errors(fit, params, stack, exact=False)
             report.dropped = sorted(set(dropped))
             return report
 
@@ -370,7 +370,11 @@ def _to_smits(src: _Source, material_path: str, file: str, baker: _Baker):
             _add_normal(src.graph, rec)
             report.inputs = "textured"
             report.textures = [p for p in baker.written if os.path.basename(p).startswith(_safe(name) + "_")]
-        report.errors = _texel_errors(fit, params, stack, points.n, exact=False)
+        if points.n > ERROR_TEXELS:
+            points = _subset(points, _error_picks(points.n))
+            params, _normals = pu.evaluate_params(rec, points)
+            stack, _ = fit.preview_to_smits(params, exact=False)
+        report.errors = _errors(fit, params, stack, exact=False)
         report.dropped = sorted(set(dropped))
         return report
     # MaterialX
@@ -386,7 +390,7 @@ def _to_smits(src: _Source, material_path: str, file: str, baker: _Baker):
     if not textured:
         stack, dropped = to(res_params.params)
         src.graph = _stack_to_graph(stack, material_path, file)
-        report.errors = fit.conversion_errors(res_params.params, stack, exact=False)
+        report.errors = _errors(fit, res_params.params, stack, exact=False)
     else:
         res = _record_resolution(rec, baker.max_res)
         points = _texel_points(res)
@@ -394,7 +398,9 @@ def _to_smits(src: _Source, material_path: str, file: str, baker: _Baker):
         stack, dropped = to(params)
         src.graph = _stack_to_graph(stack, material_path, file, baker, res, name)
         report.inputs = "textured"
-        report.errors = _texel_errors(fit, params, stack, res * res, exact=False)
+        sub = _subset(points, _error_picks(points.n))
+        sub_params, _ = _mtlx_params_at(rec, sub)
+        report.errors = _errors(fit, sub_params, to(sub_params)[0], exact=False)
     normals = [v for v in res_params.textures.values() if isinstance(v, mio.NormalMap)]
     if normals:
         _add_mtlx_normal(src.graph, normals[0])
@@ -457,27 +463,36 @@ def _subset(points, idx):
                    bitangent=points.bitangent[idx], primvars={k: v[idx] for k, v in points.primvars.items()})
 
 
-def _texel_errors(fit, source, target, n, exact=False):
-    """Mean error figures over :data:`ERROR_TEXELS` of the ``n`` texels, spread over the grid (plus
-    their worst)."""
-    picks = _error_picks(n)
-    rows = [fit.conversion_errors(source, target, source_point=int(i), target_point=int(i), exact=exact)
-            for i in picks]
-    out = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
-    out.update({f"{k}_worst": float(np.max([r[k] for r in rows])) for k in rows[0]})
-    out["texels_measured"] = int(len(picks))
+def _errors(fit, source, target, exact=False):
+    """Error figures of ``target`` against ``source`` (N points each: the mean over the points, and
+    the worst as ``<figure>_worst`` when N > 1), with :func:`usdsmits.converters.fit.conversion_errors_batch`."""
+    rows = fit.conversion_errors_batch(source, target, exact=exact)
+    out = {}
+    n = 1
+    for key, values in rows.items():
+        v = np.asarray(values, dtype=np.float64).ravel()
+        n = v.size
+        out[key] = float(np.mean(v))
+        if v.size > 1:
+            out[f"{key}_worst"] = float(np.max(v))
+    if n > 1:
+        out["texels_measured"] = int(n)
     return out
 
 
 # ------------------------------------------------------------------------------------------------ from Smits
 
 def _smits_stack(graph, cap=MAX_BAKE_RESOLUTION):
-    """(stack, res): the graph's Stack at one point (constant) or over a res² texel grid."""
+    """(stack, res, error stack): the graph's Stack at one point (constant, res 0) or over a res² texel
+    grid, and the Stack at the :data:`ERROR_TEXELS` texels the error figures are measured on."""
     if graph.is_constant():
-        return graph.to_stack(), 0
+        stack = graph.to_stack()
+        return stack, 0, stack
     files, names = _graph_textures(graph)
     res = _resolution_of(files, cap)
-    return graph.evaluate(_texel_points(res, names)), res
+    points = _texel_points(res, names)
+    sub = _subset(points, _error_picks(points.n))
+    return graph.evaluate(points), res, graph.evaluate(sub)
 
 
 def _fit_target(target: str, mtlx_model: str, stack, exact=True):
@@ -591,7 +606,7 @@ def _mtlx_outputs(params, name, res, baker, normal_path, mtlx_model):
 def _targets_from_smits(src: _Source, targets, mtlx_model, name, baker, exact=True):
     """Fitted target params per target: {target: (kind, params/consts, textures, TargetReport)}."""
     fit, *_ = _converters()
-    stack, res = _smits_stack(src.graph, baker.max_res)
+    stack, res, err_stack = _smits_stack(src.graph, baker.max_res)
     normal_path = _normal_texture(stack, res, baker, name) if res else None
     out = {}
     for target in targets:
@@ -600,10 +615,10 @@ def _targets_from_smits(src: _Source, targets, mtlx_model, name, baker, exact=Tr
                           context="universal" if target == "preview" else "mtlx",
                           dropped=sorted(set(dropped)))
         if res:
-            tr.errors = _texel_errors(fit, stack, params, res * res, exact=exact)
+            tr.errors = _errors(fit, err_stack, _fit_target(target, mtlx_model, err_stack, exact)[0], exact=exact)
             tr.inputs = "textured"
         else:
-            tr.errors = fit.conversion_errors(stack, params, exact=exact)
+            tr.errors = _errors(fit, stack, params, exact=exact)
         before = len(baker.written)
         if target == "preview":
             consts, textures = _preview_outputs(params, name, res, baker, normal_path)
@@ -823,12 +838,20 @@ def _convert_stage(source, output, to, mtlx_model, rep, update, mtlx_dir, progre
                                                 reason="inside a native instance (edit its prototype source)"))
         version = rep.converter_version
         documents = []
-        for prim in _progress(materials, progress, "convert"):
-            mrep, mtlx_record = _convert_material(stage, layer, prim, to, mtlx_model, update, baker, version, exact,
-                                                  source)
-            rep.materials.append(mrep)
-            if mtlx_record is not None:
-                documents.append(mtlx_record)
+        jobs = []
+        for prim in _progress(materials, progress, "read"):
+            job = _prepare(stage, layer, prim, to, update, baker, source)
+            rep.materials.append(job.mrep if isinstance(job, _Job) else job)
+            if isinstance(job, _Job):
+                jobs.append(job)
+        _fit_jobs(jobs, mtlx_model, baker, exact, progress)
+        from pxr import Sdf as _Sdf
+
+        with _Sdf.ChangeBlock():
+            for job in _progress(jobs, progress, "write"):
+                record = _author_job(stage, layer, job, mtlx_model, version)
+                if record is not None:
+                    documents.append(record)
         if mtlx_dir and documents:
             rep.documents.append(_write_document(mtlx_dir, output, documents, mtlx_model))
         commit_layer(layer, output)
@@ -851,8 +874,33 @@ def _open_layer(source):
     return layer
 
 
-def _convert_material(stage, layer, prim, to, mtlx_model, update, baker, version, exact, source_file):
-    _fit, mio, musd, _pu = _converters()
+class _Job:
+    """One material on its way through :func:`_convert_stage`."""
+
+    def __init__(self, prim, src, mrep, spec_path, targets):
+        self.prim = prim
+        self.path = str(prim.GetPath())
+        self.name = prim.GetName()
+        self.src = src
+        self.mrep = mrep
+        self.spec_path = spec_path
+        self.targets = targets
+        self.fitted = None
+
+
+def _catching(mrep, fn, *args):
+    """Run ``fn`` and append its warnings (one line each) to ``mrep.reason``."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        out = fn(*args)
+    for w in caught:
+        if not issubclass(w.category, DeprecationWarning):
+            mrep.reason = (mrep.reason + "; " if mrep.reason else "") + str(w.message).splitlines()[0]
+    return out
+
+
+def _prepare(stage, layer, prim, to, update, baker, source_file):
+    """A :class:`_Job` (its Smits graph ready), or a MaterialReport for skipped / up-to-date materials."""
     path = str(prim.GetPath())
     where = f"{source_file}: <{path}>"
     forced = None
@@ -861,47 +909,165 @@ def _convert_material(stage, layer, prim, to, mtlx_model, update, baker, version
         forced = (attr.Get() if attr else None) or "smits"
     try:
         src, reason = _classify(prim, forced)
-    except SmitsError as exc:
-        msg = str(exc)
-        raise SmitsError(msg if source_file in msg or "<" in msg else f"{where}: {msg}") from None
-    if src is None:
-        return MaterialReport(path, "", forced or "", status="skipped", reason=reason), None
-    mrep = MaterialReport(path, src.model, src.context, source_digest=src.digest)
-    if update and forced:
-        recorded = prim.GetAttribute("smits:conversion:sourceDigest")
-        if recorded and recorded.Get() == src.digest:
-            mrep.status = "up-to-date"
-            return mrep, None
-    spec_path = _spec_path(prim, layer)
-    name = prim.GetName()
-    try:
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
-            if src.context != "smits":
-                mrep.targets["smits"] = _to_smits(src, path, source_file, baker)
-            targets = [t for t in to if not (t == "preview" and src.context == "universal")
-                       and not (t == "mtlx" and src.context == "mtlx")]
-            fitted = _targets_from_smits(src, targets, mtlx_model, name, baker, exact)
-        for w in caught:
-            if not issubclass(w.category, DeprecationWarning):
-                mrep.reason = (mrep.reason + "; " if mrep.reason else "") + str(w.message).splitlines()[0]
+        if src is None:
+            return MaterialReport(path, "", forced or "", status="skipped", reason=reason)
+        mrep = MaterialReport(path, src.model, src.context, source_digest=src.digest)
+        if update and forced:
+            recorded = prim.GetAttribute("smits:conversion:sourceDigest")
+            if recorded and recorded.Get() == src.digest:
+                mrep.status = "up-to-date"
+                return mrep
+        if src.context != "smits":
+            mrep.targets["smits"] = _catching(mrep, _to_smits, src, path, source_file, baker)
+            mrep.targets["smits"].dropped = sorted(set(mrep.targets["smits"].dropped) | set(src.dropped))
     except SmitsError as exc:
         msg = str(exc)
         raise SmitsError(msg if msg.startswith(source_file) else f"{where}: {msg}") from None
-    if src.dropped and "smits" in mrep.targets:
-        mrep.targets["smits"].dropped = sorted(set(mrep.targets["smits"].dropped) | set(src.dropped))
-    mtlx_record = None
-    if src.context != "smits":
-        _author_smits(stage, layer, spec_path, src.graph)
-    for target, (consts, textures, tr) in fitted.items():
-        mrep.targets[target] = tr
-        if target == "preview":
-            _author_preview(layer, spec_path, consts, textures)
+    targets = tuple(t for t in to if not (t == "preview" and src.context == "universal")
+                    and not (t == "mtlx" and src.context == "mtlx"))
+    return _Job(prim, src, mrep, _spec_path(prim, layer), targets)
+
+
+def _batch_key(job):
+    """Jobs with equal keys are fitted together (constant graphs, default normals, same layer modes)."""
+    g = job.src.graph
+    if not g.is_constant():
+        return None
+    for rec in g.layers:
+        for key in ("normal", "diffuse_normal"):
+            if not np.allclose(np.asarray(rec.inputs.get(key, (0.0, 0.0, 1.0)), dtype=np.float64), (0.0, 0.0, 1.0)):
+                return None
+    return (job.targets, tuple(rec.mode for rec in g.layers), float(g.surface.get("opacity_threshold", 0.0)))
+
+
+def _group_stack(graphs):
+    """One Stack over len(graphs) points holding constant graphs of the same shape."""
+    from usdsmits.model.layering import Layer, Stack
+    from usdsmits.model.params import PARAM_SPECS, SmitsParams
+
+    layers = []
+    for k, rec0 in enumerate(graphs[0].layers):
+        kw = {}
+        for spec in PARAM_SPECS:
+            vals = [g.layers[k].inputs.get(spec.name, spec.default) for g in graphs]
+            kw[spec.name] = np.asarray(vals, dtype=bool if spec.kind == "bool" else np.float64)
+        presence = np.asarray([g.layers[k].presence for g in graphs], dtype=np.float64) if k else 1.0
+        layers.append(Layer(SmitsParams(**kw), presence=presence, mode=rec0.mode))
+    emissive = np.asarray([g.surface.get("emissive_color", (0.0, 0.0, 0.0)) for g in graphs], dtype=np.float64)
+    opacity = np.asarray([g.surface.get("opacity", 1.0) for g in graphs], dtype=np.float64)
+    return Stack(layers, emissive_color=emissive, opacity=opacity,
+                 opacity_threshold=float(graphs[0].surface.get("opacity_threshold", 0.0)))
+
+
+def _row(params, i, color_fields):
+    """Point ``i`` of N-point target params as constants (colors as tuples)."""
+    import dataclasses
+
+    out = {}
+    for f in dataclasses.fields(params):
+        if not f.init:
+            continue
+        v = getattr(params, f.name)
+        if isinstance(v, str):
+            out[f.name] = v
+            continue
+        arr = np.asarray(v)
+        if f.name in color_fields:
+            rows = arr.reshape(-1, 3)
+            out[f.name] = tuple(float(x) for x in rows[i if rows.shape[0] > 1 else 0])
         else:
-            musd.author_mtlx_network(layer, spec_path, consts, model=mtlx_model, textures=textures or None)
-            mtlx_record = mio.record_from_params(_safe(name), consts, textures or None)
-    _apply_conversion_api(layer, spec_path, mrep, version)
-    return mrep, mtlx_record
+            flat = arr.ravel()
+            x = flat[i if flat.size > 1 else 0]
+            out[f.name] = bool(x) if arr.dtype == bool else float(x)
+    return out
+
+
+def _dropped_rows(fit, target, mtlx_model, stack, n, union, exact):
+    """The dropped features of each of the ``n`` points (the fit reports them over all points)."""
+    if not union:
+        return [[] for _ in range(n)]
+    masks = getattr(fit, "dropped_masks", None)
+    if masks is not None:
+        per = masks(target if target == "preview" else mtlx_model, stack, exact=exact)
+        return [sorted(name for name, m in per.items() if bool(np.asarray(m).ravel()[i if np.size(m) > 1 else 0]))
+                for i in range(n)]
+    from usdsmits.converters.fit import _pick_stack  # noqa: F401  (fallback below when absent)
+
+
+def _fit_group(jobs, mtlx_model, exact):
+    """Fit every target of a batch of constant jobs at once."""
+    fit, mio, _musd, _pu = _converters()
+    import dataclasses
+
+    stack = _group_stack([j.src.graph for j in jobs])
+    n = len(jobs)
+    for j in jobs:
+        j.fitted = {}
+    for target in jobs[0].targets:
+        params, union = _fit_target(target, mtlx_model, stack, exact)
+        errors = fit.conversion_errors_batch(stack, params, exact=exact)
+        try:
+            dropped = _dropped_rows(fit, target, mtlx_model, stack, n, union, exact)
+        except ImportError:
+            dropped = None
+        colors = _color_fields(params)
+        model = "UsdPreviewSurface" if target == "preview" else MTLX_MODELS[mtlx_model]
+        context = "universal" if target == "preview" else "mtlx"
+        for i, j in enumerate(jobs):
+            row = _row(params, i, colors)
+            if dropped is None:  # per material: the fit only reports features over all its points
+                one = j.src.graph.to_stack()
+                drop_i = sorted(set(_fit_target(target, mtlx_model, one, exact)[1]))
+            else:
+                drop_i = dropped[i]
+            tr = TargetReport(model=model, context=context, dropped=drop_i,
+                              errors={k: float(np.asarray(v).ravel()[i]) for k, v in errors.items()})
+            if target == "preview":
+                row["use_specular_workflow"] = int(round(row["use_specular_workflow"]))
+                j.fitted[target] = (row, {}, tr)
+            else:
+                j.fitted[target] = (dataclasses.replace(params, **row), {}, tr)
+    del mio
+
+
+def _fit_jobs(jobs, mtlx_model, baker, exact, progress):
+    groups: dict = {}
+    single = []
+    for j in jobs:
+        key = _batch_key(j)
+        (groups.setdefault(key, []) if key is not None else single).append(j)
+    for key, members in groups.items():
+        if len(members) == 1:
+            single.append(members[0])
+            continue
+        for lo in range(0, len(members), 4096):
+            try:
+                _catching(members[lo].mrep, _fit_group, members[lo:lo + 4096], mtlx_model, exact)
+            except SmitsError as exc:
+                raise SmitsError(f"{members[lo].path}…: {exc}") from None
+    for j in _progress(single, progress, "fit"):
+        try:
+            j.fitted = _catching(j.mrep, _targets_from_smits, j.src, list(j.targets), mtlx_model, j.name, baker,
+                                 exact)
+        except SmitsError as exc:
+            raise SmitsError(f"<{j.path}>: {exc}") from None
+
+
+def _author_job(stage, layer, job, mtlx_model, version):
+    """Write a job's derived networks and its SmitsConversionAPI; returns its MaterialX record (or None)."""
+    _fit, mio, musd, _pu = _converters()
+    mtlx_record = None
+    if job.src.context != "smits":
+        _author_smits(stage, layer, job.spec_path, job.src.graph)
+    for target, (consts, textures, tr) in job.fitted.items():
+        job.mrep.targets[target] = tr
+        if target == "preview":
+            _author_preview(layer, job.spec_path, consts, textures)
+        else:
+            musd.author_mtlx_network(layer, job.spec_path, consts, model=mtlx_model, textures=textures or None)
+            mtlx_record = mio.record_from_params(_safe(job.name), consts, textures or None)
+    _apply_conversion_api(layer, job.spec_path, job.mrep, version)
+    return mtlx_record
 
 
 def _write_document(mtlx_dir, output, records, mtlx_model):
