@@ -1,0 +1,1715 @@
+"""Fitted conversions between Smits materials and UsdPreviewSurface / OpenPBR / Standard Surface.
+
+Pure parameters (no USD or MaterialX IO). Every function works on N shading points at once, so
+a textured material converts per texel; per point the work is table lookups and closed-form
+linear maps (no optimisation runs at conversion time).
+
+How the fit works (DESIGN §6)
+-----------------------------
+*Objective.* Target parameters minimise the difference of cosine-weighted BSDFs over view and
+light directions. Directions: view cosines μo on an 8-node Gauss–Legendre rule, light
+directions on a half-vector grid around the normal (θh log-spaced from 1e-4 rad to 0.15 rad,
+then uniform to π/2; φh uniform), mapped to ωi = reflect(ωo, h) with dωi = 4(ωo·h) dωh, so
+mirror-sharp lobes (Smits' 0.5° reflection cone) are resolved as well as the diffuse. The fitted
+residual is a relative L2, Σ W (f_target − f_smits)² / (f_smits + 0.1), which behaves like the
+L1 error that is reported.
+
+*What is tabulated* (``converters/tables/fits.npz``, built by ``converters/precompute_fits.py``,
+deterministic, ~1 minute on one core):
+
+- ``merge_<family>[i, j, k] = (roughness, gain, residual)``: the best single GGX lobe of the
+  target's lobe family for two white Smits highlight lobes of cones ``cones[i] ≤ cones[j]``
+  (degrees) holding energy shares ``shares[k]`` (sharp) and 1 − shares[k] (broad): gain × GGX
+  (roughness) ≈ Smits. Families: ``storm`` (Storm's previewSurface with its ε's), ``ggx``
+  (textbook UsdPreviewSurface), ``mx`` (MaterialX GGX with height-correlated Smith, used by
+  OpenPBR and Standard Surface). A single lobe is the ``k = last`` (share 1) slice.
+- ``preview_diffuse_<family> = (a⊥, a∥)``: the linear map of the Smits diffuse lobe (its two
+  folded colors) to UsdPreviewSurface's diffuseColor × (1 − F0).
+
+*Colors.* The Smits BSDF is linear in every folded lobe color, and the targets' Fresnel terms are
+Schlick-like in F0 / F90, so colors map per channel by linear maps: target F0 = gain·C⊥ and
+F90 = gain·C∥ of the merged highlight (colors of merged lobes add), and the diffuse color is
+a⊥·C⊥ + a∥·C∥ divided by what the target's layering takes away (Preview: 1 − F0; OpenPBR /
+Standard Surface: the cosine-weighted average of 1 − E_spec(μo), computed per point from
+MaterialX's albedo table).
+
+*Lobes to slots.* The Smits source (a :class:`usdsmits.Stack`, a :class:`usdsmits.SmitsParams`
+or a collapsed :class:`usdsmits.LobeSet`) is collapsed to its front reflected lobes (1 diffuse,
+≤ 2 specular, ≤ 2 reflection). The sharpest highlight goes to the target's coat / clearcoat when
+it is achromatic and merging it with the others would leave a residual above ``COAT_SPLIT``
+(the table's residual), "where that fits best"; every other highlight merges into the base
+specular (pairwise, sharpest first, through the merge table).
+
+*Which UsdPreviewSurface.* By default the fit targets Storm's shader exactly (``exact=True``,
+family ``storm``), since that is what renders UsdPreviewSurface in usdview: Storm's NDF
+numerator ε inflates smooth lobes ((α²+0.001)/α²), and the fitted gain takes it back where F0
+allows (F90 is fixed at 1 in the specular workflow, so smooth grazing highlights stay too bright
+in Storm whatever the fit does). ``exact=False`` fits the textbook model; errors are reported
+against both in the fidelity bench. Workflow per point: specular workflow (F0 = specularColor,
+F90 = 1, free diffuse) unless the highlight is metal-like with F0 ≈ F90 and no diffuse, where the
+metallic workflow (F0 = F90 = diffuseColor) fits better.
+
+Public API
+----------
+``smits_to_preview(src, exact=True) -> (PreviewSurfaceParams, dropped)``
+``smits_to_openpbr(src) -> (OpenPBRParams, dropped)``
+``smits_to_standard_surface(src) -> (StandardSurfaceParams, dropped)``
+``preview_to_smits(params, exact=True) -> (Stack, dropped)``
+``openpbr_to_smits(params) -> (Stack, dropped)``; ``standard_surface_to_smits(params) -> (Stack, dropped)``
+``copy_to_preview(src)``, ``copy_to_openpbr(src)``, ``copy_to_standard_surface(src)``: the
+value-copy baselines (color → base/diffuse color, roughness, metallic; coat layers → coat weight).
+``conversion_errors(source, target, render=True) -> dict(albedo_rmse, bsdf_rel_l1, sphere_rmse)``
+with models made by :func:`model` (or any callable ``f(wo, wi) -> (M, 3)`` BSDF × cos).
+``sphere_render(model) -> (64, 64, 3)``: the fixed lit-sphere render.
+
+``src`` on the Smits side is a Stack (layers bottom to top), a SmitsParams, or a LobeSet;
+``dropped`` is a sorted list of feature names the target could not hold (see
+:data:`FEATURES`), over all points. Invalid input raises :class:`usdsmits.SmitsError` naming the
+field.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from functools import lru_cache
+
+import numpy as np
+
+from usdsmits.errors import SmitsError
+from usdsmits.model import constants as K
+from usdsmits.model import layout as LY
+from usdsmits.model.layering import Layer, Stack, lobe_energy
+from usdsmits.model.lobes import Lobe, LobeSet
+from usdsmits.model.params import SmitsParams
+from usdsmits.model.bsdf import eval_bsdf
+
+from . import microfacet as mf
+from .openpbr import OpenPBRParams, eval_openpbr
+from .preview_surface import PreviewSurfaceParams, eval_preview
+from .standard_surface import StandardSurfaceParams, eval_standard_surface
+
+__all__ = [
+    "smits_to_preview", "smits_to_openpbr", "smits_to_standard_surface",
+    "preview_to_smits", "openpbr_to_smits", "standard_surface_to_smits",
+    "copy_to_preview", "copy_to_openpbr", "copy_to_standard_surface",
+    "conversion_errors", "conversion_errors_batch", "BatchValues", "BATCH_QUADRATURE", "model", "sphere_render", "load_tables", "FEATURES", "TABLE_PATH",
+]
+
+TABLE_PATH = os.path.join(os.path.dirname(os.path.abspath(__file__)), "tables", "fits.npz")
+FAMILIES = ("storm", "ggx", "mx")
+#: merge residual above which the sharpest achromatic highlight goes to the coat slot
+COAT_SPLIT = 0.12
+FEATURES = ("anisotropy", "transmission", "transmission_color", "thin", "diffuse_normal", "normal",
+            "fresnel_grazing", "fresnel_chroma", "highlight_lobes", "coat_tint", "clearcoat_fresnel",
+            "diffuse_under_metal", "emission", "opacity_color", "specular_tint")
+_FIT_EPS = 0.1
+
+
+# ----------------------------------------------------------------------------- quadrature
+
+
+def _theta_cells(n_log, n_lin, lo=1e-4, split=0.15):
+    edges = np.concatenate([[0.0], np.geomspace(lo, split, n_log + 1), np.linspace(split, math.pi / 2, n_lin + 1)[1:]])
+    a, b = edges[:-1], edges[1:]
+    mid = np.where(a > 0, np.sqrt(a * np.maximum(b, 1e-300)), 0.5 * b)
+    return mid, np.cos(a) - np.cos(b)
+
+
+@lru_cache(maxsize=8)
+def direction_grid(n_mu=8, n_log=12, n_lin=16, n_phi=12, half_phi=True, view_azimuths=(0.0,)):
+    """(wo, wi, weight, mu_index) arrays of the fit / error quadrature (see module notes).
+
+    ``weight`` integrates over μo (Gauss–Legendre on (0, 1)) and ωi; directions with ωi below the
+    horizon are left out. ``half_phi`` uses the mirror symmetry of isotropic lobes (φh ∈ [0, π],
+    weights doubled); with several ``view_azimuths`` the weights are averaged over them.
+    """
+    x, w = np.polynomial.legendre.leggauss(n_mu)
+    mu, wmu = 0.5 * (x + 1.0), 0.5 * w
+    th, wth = _theta_cells(n_log, n_lin)
+    span = math.pi if half_phi else 2.0 * math.pi
+    ph = (np.arange(n_phi) + 0.5) * span / n_phi
+    wph = span / n_phi * (2.0 if half_phi else 1.0)
+    H = np.stack(np.meshgrid(th, ph, indexing="ij"), -1).reshape(-1, 2)
+    Wh = np.repeat(wth, n_phi) * wph
+    h = np.stack([np.sin(H[:, 0]) * np.cos(H[:, 1]), np.sin(H[:, 0]) * np.sin(H[:, 1]), np.cos(H[:, 0])], 1)
+    out = []
+    for az in view_azimuths:
+        for k, (m, wm) in enumerate(zip(mu, wmu)):
+            s = math.sqrt(1 - m * m)
+            wo = np.array([s * math.cos(az), s * math.sin(az), m])
+            oh = h @ wo
+            wi = 2.0 * oh[:, None] * h - wo
+            ok = (oh > 0) & (wi[:, 2] > 1e-6)
+            out.append((np.broadcast_to(wo, (ok.sum(), 3)), wi[ok], (Wh * 4.0 * oh)[ok] * wm / len(view_azimuths),
+                        np.full(ok.sum(), k + len(mu) * list(view_azimuths).index(az))))
+    wo, wi, W, idx = (np.concatenate([o[i] for o in out]) for i in range(4))
+    wi = wi / np.linalg.norm(wi, axis=1, keepdims=True)
+    return np.ascontiguousarray(wo), np.ascontiguousarray(wi), W, idx
+
+
+# ----------------------------------------------------------------------------- models
+
+
+class Model:
+    """A single-point material as a callable ``f(wo, wi) -> (M, 3)`` (BSDF × cos, normal +z)."""
+
+    def __init__(self, fn, name=""):
+        self.fn = fn
+        self.name = name
+
+    def __call__(self, wo, wi):
+        return np.asarray(self.fn(np.asarray(wo, dtype=np.float64), np.asarray(wi, dtype=np.float64)),
+                          dtype=np.float64)
+
+
+def _pick(obj, i):
+    """Point ``i`` of a params dataclass (fields broadcast)."""
+    import dataclasses
+
+    vals = {}
+    for f in dataclasses.fields(obj):
+        if not f.init:
+            continue
+        v = getattr(obj, f.name)
+        if isinstance(v, str):
+            vals[f.name] = v
+            continue
+        a = np.asarray(v)
+        color = _color_field(obj, f)
+        if a.ndim == 2 or (a.ndim == 1 and not color):
+            a = a[i] if a.shape[0] > 1 else a[0]
+        vals[f.name] = a
+    return type(obj)(**vals)
+
+
+def _color_field(obj, f):
+    import dataclasses
+    import sys as _sys
+
+    spec = getattr(_sys.modules[type(obj).__module__], "_SPEC", None)
+    if isinstance(spec, dict) and f.name in spec:
+        return spec[f.name][0] == "color"
+    d = f.default if f.default is not dataclasses.MISSING else (
+        f.default_factory() if f.default_factory is not dataclasses.MISSING else None)
+    return np.asarray(d).shape == (3,)
+
+
+def model(material, point=0, exact=True):
+    """A :class:`Model` for point ``point`` of any supported material.
+
+    Accepts Stack / SmitsParams / LobeSet (Smits), PreviewSurfaceParams (``exact`` selects Storm's
+    shader or the textbook model), OpenPBRParams, StandardSurfaceParams, or a callable.
+    """
+    if isinstance(material, Model):
+        return material
+    if isinstance(material, (Stack, SmitsParams, Layer)):
+        lobes = _collapse(material)
+        return model(lobes, point)
+    if isinstance(material, LobeSet):
+        if material.n_points > 1:
+            lobes = LobeSet({k: _lobe_at(v, point) for k, v in material.lobes.items()},
+                            material.face_normal[min(point, material.face_normal.shape[0] - 1)], dtype=np.float64)
+        else:
+            lobes = material.astype(np.float64)
+        return Model(lambda wo, wi: eval_bsdf(lobes, wo, wi), "smits")
+    if isinstance(material, PreviewSurfaceParams):
+        p = _pick(material, point) if material.n_points > 1 else material
+        return Model(lambda wo, wi: eval_preview(p, wo, wi, exact=exact), "preview")
+    if isinstance(material, OpenPBRParams):
+        p = _pick(material, point)
+        return Model(lambda wo, wi: eval_openpbr(p, wo, wi), "openpbr")
+    if isinstance(material, StandardSurfaceParams):
+        p = _pick(material, point)
+        return Model(lambda wo, wi: eval_standard_surface(p, wo, wi), "standard_surface")
+    if callable(material):
+        return Model(material, "callable")
+    raise SmitsError(f"material: expected a Smits Stack/SmitsParams/LobeSet or target params, got "
+                     f"{type(material).__name__}")
+
+
+def _lobe_at(lobe, i):
+    def g(x):
+        if x is None:
+            return None
+        x = np.asarray(x)
+        return x[i:i + 1] if x.shape[0] > 1 else x
+    return Lobe(cperp=g(lobe.cperp), cpar=g(lobe.cpar), normal=g(lobe.normal), tangent=g(lobe.tangent),
+                p_t=g(lobe.p_t), p_b=g(lobe.p_b), eta=g(lobe.eta), fresnel_p=g(lobe.fresnel_p))
+
+
+# ----------------------------------------------------------------------------- error figures
+
+
+def _sky(w):
+    """Fixed lighting of the lit sphere: a sky gradient (up = +y) plus a soft key blob."""
+    up = w[..., 1]
+    sky = np.where(up[..., None] >= 0, np.array([0.35, 0.45, 0.6]) * (0.6 + 0.4 * up[..., None]),
+                   np.array([0.12, 0.1, 0.08]))
+    key_dir = np.array([-0.45, 0.55, 0.70])
+    key_dir = key_dir / np.linalg.norm(key_dir)
+    c = w @ key_dir
+    key = 8.0 * np.exp((c - 1.0) / 0.015)
+    return sky + key[..., None] * np.array([1.0, 0.95, 0.85])
+
+
+@lru_cache(maxsize=2)
+def _sphere_setup(res=64, n_log=8, n_lin=6, n_phi=12):
+    y, x = np.mgrid[0:res, 0:res]
+    px = (x + 0.5) / res * 2 - 1
+    py = 1 - (y + 0.5) / res * 2
+    r2 = px * px + py * py
+    inside = r2 < 1.0
+    n = np.stack([px[inside], py[inside], np.sqrt(1 - r2[inside])], 1)
+    view = np.array([0.0, 0.0, 1.0])
+    # per pixel frame: z = n, x = projection of the view (so wo lies in the xz plane)
+    t = view - (n @ view)[:, None] * n
+    tl = np.linalg.norm(t, axis=1)
+    alt = np.where(np.abs(n[:, :1]) < 0.9, [[1.0, 0, 0]], [[0, 1.0, 0]])
+    alt = alt - np.sum(alt * n, 1, keepdims=True) * n
+    t = np.where(tl[:, None] > 1e-6, t / np.maximum(tl, 1e-12)[:, None], alt / np.linalg.norm(alt, axis=1, keepdims=True))
+    b = np.cross(n, t)
+    mu = np.clip(n @ view, 1e-4, 1.0)
+    wo_l = np.stack([np.sqrt(1 - mu * mu), np.zeros_like(mu), mu], 1)
+    th, wth = _theta_gauss(n_log, n_lin)
+    ph = (np.arange(n_phi) + 0.5) * 2 * math.pi / n_phi
+    H = np.stack(np.meshgrid(th, ph, indexing="ij"), -1).reshape(-1, 2)
+    Wh = np.repeat(wth, n_phi) * (2 * math.pi / n_phi)
+    h = np.stack([np.sin(H[:, 0]) * np.cos(H[:, 1]), np.sin(H[:, 0]) * np.sin(H[:, 1]), np.cos(H[:, 0])], 1)
+    oh = wo_l @ h.T  # (P, S)
+    wi_l = 2 * oh[..., None] * h[None] - wo_l[:, None, :]
+    ok = (oh > 0) & (wi_l[..., 2] > 1e-6)
+    W = np.where(ok, Wh[None] * 4 * oh, 0.0)
+    wi_w = wi_l[..., 0:1] * t[:, None] + wi_l[..., 1:2] * b[:, None] + wi_l[..., 2:3] * n[:, None]
+    L = _sky(wi_w)  # (P, S, 3)
+    P, S = ok.shape
+    sel = ok.ravel()
+    wo_rep = np.repeat(wo_l, S, axis=0)[sel]
+    wi_rep = wi_l.reshape(-1, 3)[sel]
+    wi_rep = wi_rep / np.linalg.norm(wi_rep, axis=1, keepdims=True)
+    weight = (W[..., None] * L).reshape(-1, 3)[sel]
+    pix = np.repeat(np.arange(P), S)[sel]
+    return inside, np.ascontiguousarray(wo_rep), np.ascontiguousarray(wi_rep), weight, pix, P
+
+
+def sphere_render(material, point=0, res=64):
+    """The fixed lit-sphere render (res × res × 3, float64) of one material point.
+
+    Orthographic unit sphere seen along −z, lit by :func:`_sky` (sky gradient + a soft key light
+    ~7° wide), each pixel integrated on a fixed half-vector grid around the mirror direction
+    (θh: 8 Gauss–Legendre nodes in ln θh on [1e-4, 0.15] rad + 6 on [0.15, π/2], :func:`_theta_gauss`;
+    × 12 φh); no shadowing, background 0. The same quadrature is used
+    for source and target models.
+    """
+    f = model(material, point)
+    inside, wo, wi, weight, pix, P = _sphere_setup(res)
+    val = f(wo, wi) * weight
+    rad = np.zeros((P, 3))
+    np.add.at(rad, pix, val)
+    img = np.zeros((res, res, 3))
+    img[inside] = rad
+    return img
+
+
+def conversion_errors(source, target, render=True, source_point=0, target_point=0, exact=True):
+    """Error figures of ``target`` against ``source`` (single points; see :func:`model`).
+
+    - ``albedo_rmse``: RMSE over view cosines (8 Gauss–Legendre μo × RGB) of the directional albedo;
+    - ``bsdf_rel_l1``: ∫∫|f_t − f_s| dωi dμo / ∫∫ f_s (cosine-weighted BSDFs, RGB summed), with
+      view azimuths 0° and 90° (anisotropic sources);
+    - ``sphere_rmse``: RMSE of the lit-sphere renders over the sphere's pixels, relative to the mean
+      of the source render (``render=False`` skips it: NaN).
+    """
+    fs = model(source, source_point, exact=exact)
+    ft = model(target, target_point, exact=exact)
+    wo, wi, W, idx = direction_grid(8, 20, 16, 24, False, (0.0, math.pi / 2))
+    a = fs(wo, wi)
+    b = ft(wo, wi)
+    l1 = float(np.sum(W[:, None] * np.abs(a - b)) / max(np.sum(W[:, None] * a), 1e-12))
+    n_idx = int(idx.max()) + 1
+    ea = np.zeros((n_idx, 3))
+    eb = np.zeros((n_idx, 3))
+    np.add.at(ea, idx, a * W[:, None])
+    np.add.at(eb, idx, b * W[:, None])
+    x, w = np.polynomial.legendre.leggauss(8)
+    wm = np.tile(0.5 * w, 2) / 2.0  # the grid's weights carry 1/2 per view azimuth
+    ea /= wm[:, None]
+    eb /= wm[:, None]
+    albedo_rmse = float(np.sqrt(np.mean((ea - eb) ** 2)))
+    out = dict(albedo_rmse=albedo_rmse, bsdf_rel_l1=l1, sphere_rmse=float("nan"))
+    if render:
+        inside = _sphere_setup(64)[0]
+        ra = sphere_render(fs)[inside]
+        rb = sphere_render(ft)[inside]
+        out["sphere_rmse"] = float(np.sqrt(np.mean((ra - rb) ** 2)) / max(float(np.mean(ra)), 1e-9))
+    return out
+
+
+# ----------------------------------------------------------------------------- batch error figures
+#
+# conversion_errors_batch: the three figures of :func:`conversion_errors` for N material pairs at
+# once, on one coarser direction set shared by all N (see BATCH_QUADRATURE), with the targets'
+# per-pair arithmetic in numba kernels (the per-point parts come from the models' own code:
+# openpbr._derived, standard_surface._derived, preview_surface._resolve, microfacet tables) and the
+# Smits side through usdsmits.eval_bsdf on the expanded lobe fields.
+
+#: quadrature of :func:`conversion_errors_batch` (documented in its docstring)
+BATCH_QUADRATURE = dict(n_mu=8, n_log=12, n_lin=6, n_phi_half=4, sphere_res=24)
+
+import cmath  # noqa: E402
+
+import numba as _nb  # noqa: E402
+
+_NJ = dict(cache=True, nogil=True)
+
+
+@_nb.njit(**_NJ)
+def _nb_ggx_v(hz, t2o, t2i, mo, alpha):
+    a2 = alpha * alpha
+    if hz <= 0.0:
+        return 0.0
+    d = hz * hz * (a2 - 1.0) + 1.0
+    D = a2 / (math.pi * d * d + 1e-12)
+    lo = 0.5 * (math.sqrt(1.0 + a2 * t2o) - 1.0)
+    li = 0.5 * (math.sqrt(1.0 + a2 * t2i) - 1.0)
+    return D / (1.0 + lo + li) / (4.0 * max(mo, 1e-9))
+
+
+@_nb.njit(**_NJ)
+def _nb_fdiel(c, eta):
+    c = min(max(abs(c), 0.0), 1.0)
+    s2 = (1.0 - c * c) / (eta * eta)
+    if s2 >= 1.0:
+        return 1.0
+    ct = math.sqrt(min(max(1.0 - s2, 0.0), 1.0))
+    rs = (c - eta * ct) / (c + eta * ct + 1e-12)
+    rp = (eta * c - ct) / (eta * c + ct + 1e-12)
+    return 0.5 * (rs * rs + rp * rp)
+
+
+@_nb.njit(**_NJ)
+def _nb_kc_ei(ew, n, imu, fmu):
+    return (1.0 - fmu) * ew[n, imu] + fmu * ew[n, imu + 1]
+
+
+_C1_FON = 0.5 - 2.0 / (3.0 * math.pi)
+
+
+@_nb.njit(**_NJ)
+def _nb_efon(mu, r):
+    m = 1.0 - mu
+    g = m * (0.0571085289 + m * (0.491881867 + m * (-0.332181442 + m * 0.0714429953)))
+    return (1.0 + r * g) / (1.0 + _C1_FON * r)
+
+
+@_nb.njit(**_NJ)
+def _nb_openpbr(kk, mo, mi, hz, coh, t2o, t2i, sdot, imu, fmu,
+                cw, a_coat, coat_ior, a_spec, eta, metal, sw, spec_color, f0m, b82, atten,
+                ec_o, es_o, eo, ew, kc_den, fms, rho, dr, avg, rho_ms, tw, op, out):
+    N = cw.shape[0]
+    M = mo.shape[0]
+    mb = 1.0 / 7.0
+    for n in range(N):
+        for j in range(M):
+            k = kk[j]
+            m_o = mo[j]
+            m_i = mi[j]
+            c = min(max(coh[j], 0.0), 1.0)
+            tc = 1.0 - cw[n] * ec_o[n, k]
+            res0 = 0.0
+            res1 = 0.0
+            res2 = 0.0
+            if cw[n] > 0.0:
+                v = _nb_ggx_v(hz[j], t2o[j], t2i[j], m_o, a_coat[n])
+                cv = cw[n] * v * _nb_fdiel(c, coat_ior[n])
+                res0 += cv
+                res1 += cv
+                res2 += cv
+            vs = _nb_ggx_v(hz[j], t2o[j], t2i[j], m_o, a_spec[n])
+            sp = (1.0 - metal[n]) * vs * _nb_fdiel(c, eta[n])
+            mw = metal[n] * sw[n]
+            u = 1.0 - c
+            u5 = u * u * u * u * u
+            u6 = c * u5 * u
+            ei = _nb_kc_ei(ew, n, imu[j], fmu[j])
+            shape = (1.0 - eo[n, k]) * (1.0 - ei) / kc_den[n] * max(m_i, 0.0)
+            ts = 1.0 - es_o[n, k]
+            # EON diffuse
+            r = dr[n]
+            moc = min(max(m_o, 1e-9), 1.0)
+            mic = min(max(m_i, 1e-9), 1.0)
+            s = sdot[j]
+            st = s / max(moc, mic) if s > 0 else s
+            AF = 1.0 / (1.0 + _C1_FON * r)
+            fss = AF * (1.0 + r * st) / math.pi
+            if r > 0:
+                ms = (max(1e-7, 1.0 - _nb_efon(moc, r)) * max(1e-7, 1.0 - _nb_efon(mic, r))
+                      / max(1e-7, 1.0 - avg[n]) / math.pi)
+            else:
+                ms = 0.0
+            dw = (1.0 - metal[n]) * (1.0 - tw[n]) * ts
+            for ch in range(3):
+                fs_ = f0m[n, ch] + (1.0 - f0m[n, ch]) * u5
+                f82 = min(max(fs_ - u6 * b82[n, ch], 0.0), 1.0)
+                under = atten[n, ch] * tc
+                val = sp * spec_color[n, ch] + mw * vs * f82 + mw * fms[n, ch] * shape
+                dif = (rho[n, ch] * fss + (rho_ms[n, ch] * ms if r > 0 else 0.0)) * m_i
+                val = under * (val + dw * dif)
+                if ch == 0:
+                    res0 += val
+                elif ch == 1:
+                    res1 += val
+                else:
+                    res2 += val
+            out[n, j, 0] = res0 * op[n]
+            out[n, j, 1] = res1 * op[n]
+            out[n, j, 2] = res2 * op[n]
+
+
+@_nb.njit(**_NJ)
+def _nb_standard_surface(kk, mo, mi, hz, coh, t2o, t2i, sdot, imu, fmu,
+                         cw, a_coat, coat_ior, a_main, eta, metal, sw, spec_color, n_met, k_met, atten,
+                         ec_o, es_o, eo, ew, kc_den, fms, sigma, base, diff_color, trans, cov, out):
+    N = cw.shape[0]
+    M = mo.shape[0]
+    for n in range(N):
+        s2 = sigma[n] * sigma[n]
+        A = 1.0 - 0.5 * s2 / (s2 + 0.33)
+        B = 0.45 * s2 / (s2 + 0.09)
+        for j in range(M):
+            k = kk[j]
+            m_o = mo[j]
+            m_i = mi[j]
+            c = min(max(coh[j], 0.0), 1.0)
+            tc = 1.0 - cw[n] * ec_o[n, k]
+            coat = 0.0
+            if cw[n] > 0.0:
+                coat = cw[n] * _nb_ggx_v(hz[j], t2o[j], t2i[j], m_o, a_coat[n]) * _nb_fdiel(c, coat_ior[n])
+            vm = _nb_ggx_v(hz[j], t2o[j], t2i[j], m_o, a_main[n])
+            sp = (1.0 - metal[n]) * sw[n] * vm * _nb_fdiel(c, eta[n])
+            ei = _nb_kc_ei(ew, n, imu[j], fmu[j])
+            shape = (1.0 - eo[n, k]) * (1.0 - ei) / kc_den[n] * max(m_i, 0.0)
+            ts = 1.0 - sw[n] * es_o[n, k]
+            s = sdot[j]
+            st = s / max(max(m_o, m_i), 1e-9) if s > 0 else 0.0
+            on = (A + B * st) * m_i / math.pi
+            dw = (1.0 - metal[n]) * ts * (1.0 - trans[n]) * base[n] * on
+            cc = min(max(abs(c), 1e-9), 1.0)
+            for ch in range(3):
+                fc = 0.0
+                if metal[n] > 0.0:
+                    e = complex(n_met[n, ch], k_met[n, ch])
+                    e2 = e * e
+                    root = cmath.sqrt(e2 - (1.0 - cc * cc))
+                    rs = (cc - root) / (cc + root)
+                    rp = (e2 * cc - root) / (e2 * cc + root)
+                    fc = 0.5 * (abs(rs) ** 2 + abs(rp) ** 2)
+                    fc = min(max(fc, 0.0), 1.0)
+                under = atten[n, ch] * tc
+                val = coat + under * (sp * spec_color[n, ch] + metal[n] * vm * fc + metal[n] * fms[n, ch] * shape
+                                      + dw * diff_color[n, ch])
+                out[n, j, ch] = val * cov[n, ch]
+
+
+@_nb.njit(**_NJ)
+def _nb_storm_w(alpha, nh2, s2, ne, nl, pi, eps, exact):
+    a2 = alpha * alpha
+    den = nh2 * a2 + s2
+    if exact:
+        d = (a2 + 0.001) / (pi * den * den)
+    else:
+        d = a2 / (pi * den * den)
+    kq = 0.5 * alpha
+    g = ne / (ne * (1.0 - kq) + kq) * (nl / (nl * (1.0 - kq) + kq))
+    return g * d / (4.0 * nl * ne + eps) * nl
+
+
+@_nb.njit(**_NJ)
+def _nb_preview(mo, mi, nh2, s2, eh, diffuse, f0, f90, rough, coat, coat_f0, coat_rough, scale, exact, out):
+    N = rough.shape[0]
+    M = mo.shape[0]
+    pi = 3.1415 if exact else math.pi
+    eps = 0.001 if exact else 0.0
+    for n in range(N):
+        a_s = rough[n] * rough[n]
+        a_c = coat_rough[n] * coat_rough[n]
+        for j in range(M):
+            ne = mo[j]
+            nl = mi[j]
+            fres = max(0.0, 1.0 - eh[j]) ** 5
+            # specular weights (evaluateDirectSpecular × N·L)
+            ws = _nb_storm_w(a_s, nh2[j], s2[j], ne, nl, pi, eps, exact)
+            wc = _nb_storm_w(a_c, nh2[j], s2[j], ne, nl, pi, eps, exact) if coat[n] != 0.0 else 0.0
+            cf = coat_f0[n] + (1.0 - coat_f0[n]) * fres
+            for ch in range(3):
+                f = f0[n, ch] + (f90[n, ch] - f0[n, ch]) * fres
+                val = diffuse[n, ch] * (1.0 - f) * nl / pi + f * ws + coat[n] * cf * wc
+                out[n, j, ch] = val * scale[n]
+
+
+def _theta_gauss(n_log, n_lin, lo=1e-4, split=0.15):
+    """θh nodes and solid-angle weights (per unit φ): Gauss–Legendre in ln θ on [lo, split]
+    (dω = sin θ · θ d(ln θ)), Gauss–Legendre in θ on [split, π/2], plus the cap [0, lo]."""
+    x, w = np.polynomial.legendre.leggauss(n_log)
+    a, b = math.log(lo), math.log(split)
+    u = a + (b - a) * 0.5 * (x + 1)
+    t1 = np.exp(u)
+    w1 = (b - a) * 0.5 * w * np.sin(t1) * t1
+    x, w = np.polynomial.legendre.leggauss(n_lin)
+    t2 = split + (math.pi / 2 - split) * 0.5 * (x + 1)
+    w2 = (math.pi / 2 - split) * 0.5 * w * np.sin(t2)
+    return np.concatenate([[0.5 * lo], t1, t2]), np.concatenate([[1 - math.cos(lo)], w1, w2])
+
+
+class _BatchGrid:
+    """One shared direction set: view cosines × half vectors, weights, per-direction angle terms,
+    and the lit-sphere operator. ``full``: φh over [0, 2π) at view azimuths 0 and π/2 (for
+    anisotropic or tilted Smits lobes); else φh over [0, π] with doubled weights (isotropic)."""
+
+    def __init__(self, n_mu, n_log, n_lin, n_phi_half, sphere_res, full):
+        x, w = np.polynomial.legendre.leggauss(n_mu)
+        mu, wmu = 0.5 * (x + 1.0), 0.5 * w
+        th, wth = _theta_gauss(n_log, n_lin)
+        n_phi = 2 * n_phi_half if full else n_phi_half
+        span = 2 * math.pi if full else math.pi
+        ph = (np.arange(n_phi) + 0.5) * span / n_phi
+        wph = span / n_phi * (1.0 if full else 2.0)
+        TH, PH = np.meshgrid(th, ph, indexing="ij")
+        TH, PH = TH.ravel(), PH.ravel()
+        lin = np.repeat(np.arange(len(th)) > n_log, n_phi)  # the uniform θh cells
+        Wh = np.repeat(wth, n_phi) * wph
+        h = np.stack([np.sin(TH) * np.cos(PH), np.sin(TH) * np.sin(PH), np.cos(TH)], 1)
+        azs = (0.0, math.pi / 2) if full else (0.0,)
+        S = h.shape[0]
+        wo, wi, W, kk, cols = [], [], [], [], []
+        for a, az in enumerate(azs):
+            for k, (m, wm) in enumerate(zip(mu, wmu)):
+                s = math.sqrt(1 - m * m)
+                o = np.array([s * math.cos(az), s * math.sin(az), m])
+                # rotate the half-vector grid with the view azimuth (the grid is symmetric anyway)
+                ca, sa = math.cos(az), math.sin(az)
+                hr = np.stack([ca * h[:, 0] - sa * h[:, 1], sa * h[:, 0] + ca * h[:, 1], h[:, 2]], 1)
+                oh = hr @ o
+                v = 2.0 * oh[:, None] * hr - o
+                ok = (oh > 0) & (v[:, 2] > 1e-6)
+                wgt = Wh * 4.0 * oh
+                # calibrate the coarse uniform cells so that a Lambertian integrates to 1 exactly
+                # (the log cells near the mirror direction, where sharp lobes live, are kept)
+                vz = np.where(ok, v[:, 2] / np.maximum(np.linalg.norm(v, axis=1), 1e-12), 0.0) / math.pi
+                e_log = np.sum((wgt * vz)[ok & ~lin])
+                e_lin = np.sum((wgt * vz)[ok & lin])
+                wgt = np.where(lin, wgt * (1.0 - e_log) / max(e_lin, 1e-12), wgt)
+                wo.append(np.broadcast_to(o, (ok.sum(), 3)))
+                wi.append(v[ok])
+                W.append(wgt[ok] * wm / len(azs))
+                kk.append(np.full(ok.sum(), k + n_mu * a))
+                # column index of (a, k, s) for the sphere operator (-1: dropped)
+                col = np.full(S, -1)
+                col[ok] = np.arange(ok.sum()) + sum(len(c) for c in wo[:-1])
+                cols.append(col)
+        self.wo = np.ascontiguousarray(np.concatenate(wo))
+        wi = np.concatenate(wi)
+        self.wi = np.ascontiguousarray(wi / np.linalg.norm(wi, axis=1, keepdims=True))
+        self.W = np.concatenate(W)
+        self.k = np.concatenate(kk).astype(np.int64)
+        self.n_nodes = n_mu * len(azs)
+        self.M = self.W.shape[0]
+        self.wmu_nodes = np.tile(wmu, len(azs)) / len(azs)
+        # albedo operator: E[node] = Σ_j f_j W_j / wmu[node]
+        Q = np.zeros((self.M, self.n_nodes))
+        Q[np.arange(self.M), self.k] = self.W / self.wmu_nodes[self.k]
+        self.Q = Q
+        self._angles()
+        self._sphere(mu, h, Wh, cols[:n_mu], n_phi_half, full, sphere_res)
+
+    def _angles(self):
+        wo, wi = self.wo, self.wi
+        mo, mi = wo[:, 2], wi[:, 2]
+        hv = wo + wi
+        hn = hv / (np.linalg.norm(hv, axis=1, keepdims=True) + 1e-12)
+        self.mo, self.mi = mo.copy(), mi.copy()
+        self.hz = hn[:, 2].copy()
+        self.coh = np.clip(np.sum(wo * hn, axis=1), 0.0, 1.0)
+        t2 = lambda m: (1.0 - np.clip(np.abs(m), 1e-9, 1) ** 2) / np.clip(np.abs(m), 1e-9, 1) ** 2  # noqa: E731
+        self.t2o, self.t2i = t2(mo), t2(mi)
+        self.sdot = np.sum(wo * wi, axis=1) - mo * mi
+        i, f = mf._lerp_idx(np.abs(mi), mf._MU)
+        self.imu, self.fmu = i.astype(np.int64), f
+        from .preview_surface import _half_angles
+
+        self.nh2, self.s2, self.eh = _half_angles(wo, wi, np.array([0.0, 0.0, 1.0]))
+
+    def _sphere(self, mu, h, Wh, cols, n_phi_half, full, res):
+        """Lit-sphere operator A (3, M, P): render[p, c] = Σ_j A[c, j, p] f_j[c]."""
+        y, x = np.mgrid[0:res, 0:res]
+        px = (x + 0.5) / res * 2 - 1
+        py = 1 - (y + 0.5) / res * 2
+        r2 = px * px + py * py
+        inside = r2 < 1.0
+        n = np.stack([px[inside], py[inside], np.sqrt(1 - r2[inside])], 1)
+        view = np.array([0.0, 0.0, 1.0])
+        t = view - (n @ view)[:, None] * n
+        tl = np.linalg.norm(t, axis=1)
+        alt = np.where(np.abs(n[:, :1]) < 0.9, [[1.0, 0, 0]], [[0, 1.0, 0]])
+        alt = alt - np.sum(alt * n, 1, keepdims=True) * n
+        t = np.where(tl[:, None] > 1e-6, t / np.maximum(tl, 1e-12)[:, None],
+                     alt / np.linalg.norm(alt, axis=1, keepdims=True))
+        b = np.cross(n, t)
+        mp = np.clip(n @ view, 1e-4, 1.0)
+        P = mp.shape[0]
+        # full half-vector set of the lighting (φh over 2π) and its column in the evaluation grid
+        if full:
+            hs, ws, smap = h, Wh, np.arange(h.shape[0])
+        else:
+            mirror = h * np.array([1.0, -1.0, 1.0])
+            hs = np.concatenate([h, mirror])
+            ws = np.concatenate([Wh, Wh]) * 0.5
+            smap = np.concatenate([np.arange(h.shape[0])] * 2)
+        wo_l = np.stack([np.sqrt(1 - mp * mp), np.zeros(P), mp], 1)
+        oh = wo_l @ hs.T
+        wil = 2 * oh[..., None] * hs[None] - wo_l[:, None, :]
+        ok = (oh > 0) & (wil[..., 2] > 1e-6)
+        Wp = np.where(ok, ws[None] * 4 * oh, 0.0)
+        wiw = wil[..., 0:1] * t[:, None] + wil[..., 1:2] * b[:, None] + wil[..., 2:3] * n[:, None]
+        L = _sky(wiw) * Wp[..., None]  # (P, S', 3)
+        # interpolate f between the two view-cosine rings around each pixel (at the same half vector)
+        i = np.clip(np.searchsorted(mu, mp) - 1, 0, len(mu) - 2)
+        f = np.clip((mp - mu[i]) / (mu[i + 1] - mu[i]), 0.0, 1.0)
+        A = np.zeros((3, self.M, P))
+        cols = np.stack(cols)  # (n_mu, S)
+        pix = np.arange(P)
+        for s_ in range(hs.shape[0]):
+            c0 = cols[i, smap[s_]]
+            c1 = cols[i + 1, smap[s_]]
+            w0 = np.where(c0 >= 0, 1 - f, 0.0)
+            w1 = np.where(c1 >= 0, f, 0.0)
+            tot = w0 + w1
+            w0 = np.where(tot > 0, w0 / np.maximum(tot, 1e-12), 0.0)
+            w1 = np.where(tot > 0, w1 / np.maximum(tot, 1e-12), 0.0)
+            for cc, ww in ((c0, w0), (c1, w1)):
+                sel = (cc >= 0) & (ww > 0)
+                for ch in range(3):
+                    np.add.at(A[ch], (cc[sel], pix[sel]), ww[sel] * L[sel, s_, ch])
+        self.A = A
+        self.A32 = np.ascontiguousarray(A, dtype=np.float32)
+        self.A_sum = A.sum(2)
+        self.n_pix = P
+
+
+@lru_cache(maxsize=4)
+def _batch_grid(full=False, **kw):
+    q = dict(BATCH_QUADRATURE)
+    q.update(kw)
+    return _BatchGrid(q["n_mu"], q["n_log"], q["n_lin"], q["n_phi_half"], q["sphere_res"], bool(full))
+
+
+def _rows(d, n):
+    """Broadcast a dict of per-point arrays (first axis 1 or n) to n points, contiguous float64."""
+    out = {}
+    for k, v in d.items():
+        a = np.asarray(v)
+        if a.dtype == bool:
+            a = a.astype(np.float64)
+        a = np.asarray(a, dtype=np.float64)
+        if a.ndim == 0:
+            a = a.reshape(1)
+        if a.shape[0] != n:
+            a = np.broadcast_to(a[:1], (n,) + a.shape[1:])
+        out[k] = np.ascontiguousarray(a)
+    return out
+
+
+def _mu_tab(fn, n):
+    """fn(μ (n, K)) on the table's μ axis for the Kulla–Conty lookups."""
+    return np.ascontiguousarray(fn(np.broadcast_to(mf._MU, (n, mf._MU.size))))
+
+
+def _eval_targets_batch(mat, G, n, exact):
+    """(n, M, 3) values of target params ``mat`` on the batch grid ``G``."""
+    out = np.empty((n, G.M, 3))
+    K = G.n_nodes
+    # view cosine of each node (node k → mu); azimuth copies share it
+    node_mu = np.zeros(K)
+    node_mu[G.k] = G.mo
+    if isinstance(mat, PreviewSurfaceParams):
+        from .preview_surface import _resolve
+
+        r = _rows(_resolve(mat, n if mat.n_points == 1 else mat.n_points, True), n)
+        _nb_preview(G.mo, G.mi, G.nh2, G.s2, G.eh, r["diffuse"], r["f0"], r["f90"], r["rough"], r["coat"],
+                    r["coat_f0"], r["coat_rough"], r["scale"], bool(exact), out)
+        return out
+    if isinstance(mat, OpenPBRParams):
+        from .openpbr import _derived as _od, _metal_fresnel as _omf
+
+        q, m = _od(mat)
+        q = _rows(q, n)
+        at = lambda fn: np.ascontiguousarray(fn(np.broadcast_to(node_mu, (n, K))))  # noqa: E731
+        ec_o = at(lambda mu: mf.diel_albedo(mu, q["coat_roughness"][:, None], q["coat_ior"][:, None]))
+        es_o = at(lambda mu: mf.diel_albedo(mu, q["r_spec"][:, None], q["eta"][:, None]))
+        eo = at(lambda mu: mf.ggx_albedo_white(mu, q["r_spec"][:, None]))
+        ew = _mu_tab(lambda mu: mf.ggx_albedo_white(mu, q["r_spec"][:, None]), n)
+        eavg = mf.ggx_albedo_avg(q["r_spec"])
+        favg = mf.fresnel_avg(_omf(q), n)
+        fms = favg * favg * eavg[:, None] / (1.0 - favg * (1.0 - eavg[:, None]))
+        kc_den = np.pi * np.maximum(1.0 - eavg, 1e-6)
+        f0m = q["base_weight"][:, None] * q["base_color"]
+        mb = 1.0 / 7.0
+        fsb = f0m + (1.0 - f0m) * (1.0 - mb) ** 5
+        b82 = fsb * (1.0 - q["specular_color"]) / (mb * (1.0 - mb) ** 6)
+        rho = f0m
+        r = q["base_diffuse_roughness"]
+        AF = 1.0 / (1.0 + mf._C1_FON * r)
+        avg = AF * (1.0 + mf._C2_FON * r)
+        rho_ms = rho * rho * avg[:, None] / (1.0 - rho * (1.0 - avg[:, None]))
+        c = lambda a: np.ascontiguousarray(a, dtype=np.float64)  # noqa: E731
+        _nb_openpbr(G.k, G.mo, G.mi, G.hz, G.coh, G.t2o, G.t2i, G.sdot, G.imu, G.fmu,
+                    q["coat_weight"], q["a_coat"], q["coat_ior"], q["a_spec"], q["eta"], q["base_metalness"],
+                    q["specular_weight"], q["specular_color"], c(f0m), c(b82), c(q["atten"]), ec_o, es_o, eo, ew,
+                    c(kc_den), c(fms), c(rho), r, c(avg), c(rho_ms), q["transmission_weight"],
+                    q["geometry_opacity"], out)
+        return out
+    if isinstance(mat, StandardSurfaceParams):
+        from .standard_surface import _derived as _sd, _metal_fresnel as _smf
+
+        q, m = _sd(mat)
+        q = _rows(q, n)
+        at = lambda fn: np.ascontiguousarray(fn(np.broadcast_to(node_mu, (n, K))))  # noqa: E731
+        ec_o = at(lambda mu: mf.diel_albedo(mu, q["coat_roughness"][:, None], q["coat_IOR"][:, None]))
+        es_o = at(lambda mu: mf.diel_albedo(mu, q["r_main"][:, None], q["eta"][:, None]))
+        eo = at(lambda mu: mf.ggx_albedo_white(mu, q["r_main"][:, None]))
+        ew = _mu_tab(lambda mu: mf.ggx_albedo_white(mu, q["r_main"][:, None]), n)
+        eavg = mf.ggx_albedo_avg(q["r_main"])
+        favg = mf.fresnel_avg(_smf(q), n)
+        fms = favg * favg * eavg[:, None] / (1.0 - favg * (1.0 - eavg[:, None]))
+        kc_den = np.pi * np.maximum(1.0 - eavg, 1e-6)
+        c = lambda a: np.ascontiguousarray(a, dtype=np.float64)  # noqa: E731
+        _nb_standard_surface(G.k, G.mo, G.mi, G.hz, G.coh, G.t2o, G.t2i, G.sdot, G.imu, G.fmu,
+                             q["coat"], q["a_coat"], q["coat_IOR"], q["a_main"], q["eta"], q["metalness"],
+                             q["specular"], q["specular_color"], c(q["n_met"]), c(q["k_met"]), c(q["atten"]),
+                             ec_o, es_o, eo, ew, c(kc_den), c(fms), q["diffuse_roughness"], q["base"],
+                             c(q["diff_color"]), q["transmission"], c(q["opacity"]), out)
+        return out
+    raise SmitsError(f"material: expected target params, got {type(mat).__name__}")
+
+
+def _smits_full_mask(ls):
+    """Points whose lobes are anisotropic or not aligned with +z (need the full grid)."""
+    P = ls.n_points
+    z = np.array([0.0, 0.0, 1.0])
+    full = np.zeros(P, dtype=bool)
+    fnrm = np.broadcast_to(ls.face_normal, (P, 3))
+    full |= np.abs(fnrm - z).max(1) > 1e-9
+    for lobe in ls.lobes.values():
+        nr = np.broadcast_to(np.asarray(lobe.normal, dtype=np.float64), (P, 3))
+        full |= np.abs(nr - z).max(1) > 1e-9
+        if lobe.p_t is not None and lobe.p_b is not None:
+            full |= np.broadcast_to(np.abs(np.log(np.asarray(lobe.p_t) / np.asarray(lobe.p_b))) > 1e-9, (P,))
+    return full
+
+
+def _eval_smits_batch(ls, G, idx, chunk=16_000):
+    """(len(idx), M, 3) values of points ``idx`` of the LobeSet ``ls`` on the grid ``G``
+    (float32 kernels: the figures need ~1e-6 relative, not float64; chunks small enough for the
+    expanded lobe fields to stay in cache)."""
+    import copy
+
+    n = len(idx)
+    out = np.empty((n, G.M, 3))
+    ls32 = ls if ls.dtype == np.float32 else _as32(ls)
+    per = max(1, chunk // G.M)
+    wo = np.tile(G.wo, (min(per, n), 1))
+    wi = np.tile(G.wi, (min(per, n), 1))
+    if ls32.F.shape[1] == 1:
+        one = eval_bsdf(ls32, G.wo, G.wi)
+        out[:] = one[None]
+        return out
+    sub = copy.copy(ls32)
+    for lo in range(0, n, per):
+        sl = idx[lo:lo + per]
+        k = len(sl)
+        sub.F = np.ascontiguousarray(np.repeat(ls32.F[:, sl], G.M, axis=1))
+        sub.n_points = k * G.M
+        out[lo:lo + k] = eval_bsdf(sub, wo[:k * G.M], wi[:k * G.M]).reshape(k, G.M, 3)
+    return out
+
+
+def _as32(ls):
+    import copy
+
+    c = copy.copy(ls)
+    c.dtype = np.dtype(np.float32)
+    c.F = np.ascontiguousarray(ls.F, dtype=np.float32)
+    c.norm_table, c.fresnel_table, c.aniso_table = (np.ascontiguousarray(t, dtype=np.float32) for t in
+                                                    (ls.norm_table, ls.fresnel_table, ls.aniso_table))
+    return c
+
+
+def _batch_n(mat):
+    if isinstance(mat, BatchValues):
+        return mat.n
+    if isinstance(mat, (Stack, SmitsParams, Layer, LobeSet)):
+        return _collapse(mat).n_points
+    if isinstance(mat, (PreviewSurfaceParams,)):
+        return mat.n_points
+    if isinstance(mat, (OpenPBRParams, StandardSurfaceParams)):
+        from .openpbr import _derived as _od
+        from .standard_surface import _derived as _sd
+
+        return (_od if isinstance(mat, OpenPBRParams) else _sd)(mat)[1]
+    raise SmitsError(f"material: expected a Smits Stack/SmitsParams/LobeSet or target params, got "
+                     f"{type(mat).__name__}")
+
+
+class BatchValues:
+    """A material's values (its own N points) on the batch grid; pass it as ``source`` (or
+    ``target``) of :func:`conversion_errors_batch` to reuse it for several targets."""
+
+    def __init__(self, material, exact=True):
+        self.exact = bool(exact)
+        if isinstance(material, (Stack, SmitsParams, Layer)):
+            material = _collapse(material)
+        self.material = material
+        self.n = _batch_n(material)
+        G = _batch_grid(False)
+        if isinstance(material, LobeSet):
+            self.full = _smits_full_mask(material)
+            self.half = self._smits(G, np.arange(self.n))
+        else:
+            self.full = np.zeros(self.n, dtype=bool)
+            self.half = _eval_targets_batch(material, G, self.n, self.exact)
+
+    def _smits(self, G, idx):
+        ls = self.material
+        if ls.n_points == 1:
+            one = _eval_smits_batch(ls, G, np.zeros(1, int))
+            return np.broadcast_to(one, (len(idx),) + one.shape[1:])
+        return _eval_smits_batch(ls, G, idx)
+
+    def full_values(self, idx):
+        """(len(idx), M_full, 3) values on the full grid for points ``idx``."""
+        G = _batch_grid(True)
+        if isinstance(self.material, LobeSet):
+            return self._smits(G, idx)
+        if self.n == 1:
+            one = _eval_targets_batch(self.material, G, 1, self.exact)
+            return np.broadcast_to(one, (len(idx),) + one.shape[1:])
+        return _eval_targets_batch(_take_points(self.material, idx), G, len(idx), self.exact)
+
+
+def _take_points(mat, idx):
+    """Points ``idx`` of target params (fields broadcast)."""
+    import dataclasses
+
+    n = _batch_n(mat)
+    vals = {}
+    for f in dataclasses.fields(mat):
+        if not f.init:
+            continue
+        v = getattr(mat, f.name)
+        if isinstance(v, str):
+            vals[f.name] = v
+            continue
+        a = np.asarray(v)
+        color = _color_field(mat, f)
+        if (a.ndim == 2) or (a.ndim == 1 and not color):
+            a = a[idx] if a.shape[0] == n and n > 1 else np.broadcast_to(a[:1], (len(idx),) + a.shape[1:])
+        vals[f.name] = a
+    return type(mat)(**vals)
+
+
+def _figures(fs, ft, G, render):
+    n, M, _ = fs.shape
+    d = ft - fs
+    l1 = np.abs(d).sum(2) @ G.W / np.maximum(fs.sum(2) @ G.W, 1e-12)
+    dE = (d.transpose(0, 2, 1).reshape(n * 3, M) @ G.Q)
+    alb = np.sqrt(np.mean(dE.reshape(n, -1) ** 2, axis=1))
+    sph = np.full(n, np.nan)
+    if render:
+        # mean of the source render: one vector; the difference render: float32 matrix products
+        mean_a = sum(fs[:, :, c] @ G.A_sum[c] for c in range(3)) / (3 * G.n_pix)
+        d32 = d.astype(np.float32)
+        sq = sum(np.sum((d32[:, :, c] @ G.A32[c]) ** 2, axis=1, dtype=np.float64) for c in range(3))
+        sph = np.sqrt(sq / (3 * G.n_pix)) / np.maximum(mean_a, 1e-9)
+    return dict(albedo_rmse=alb, bsdf_rel_l1=l1, sphere_rmse=sph)
+
+
+_LAST_SOURCE = []
+
+
+def _values(mat, exact):
+    """BatchValues of ``mat``, reusing the last one made for the same object (a source converted
+    to several targets is evaluated once)."""
+    if isinstance(mat, BatchValues):
+        return mat
+    for obj, ex, bv in _LAST_SOURCE:
+        if obj is mat and ex == exact:
+            return bv
+    bv = BatchValues(mat, exact)
+    if isinstance(mat, (Stack, SmitsParams, Layer, LobeSet)):
+        _LAST_SOURCE[:] = [(mat, exact, bv)]
+    return bv
+
+
+def conversion_errors_batch(source, target, exact=True, render=True):
+    """The figures of :func:`conversion_errors` for N material pairs at once: dict of (N,) arrays.
+
+    ``source`` / ``target``: materials over N points (Stack / SmitsParams / LobeSet, or
+    PreviewSurfaceParams / OpenPBRParams / StandardSurfaceParams; a 1-point one broadcasts), or a
+    :class:`BatchValues` made once and reused for several targets. ``exact`` selects Storm's
+    UsdPreviewSurface (as in :func:`conversion_errors`).
+
+    Quadrature (:data:`BATCH_QUADRATURE`, shared by all N): 8 Gauss–Legendre view cosines × a
+    half-vector grid of 6 log-spaced θh cells (1e-4…0.15 rad) + 6 uniform cells (…π/2) × 6 φh
+    cells over [0, π] (isotropic mirror symmetry, weights doubled) — 576 direction pairs. Points
+    whose Smits lobes are anisotropic or tilted are evaluated on the full φh range at view
+    azimuths 0 and π/2 (1152 pairs each) as the accurate figures do. The lit sphere is rendered
+    at 24×24 pixels (452 inside) with the same half vectors (mirrored to the full circle) around
+    each pixel's mirror direction, the BSDF value at the pixel's view cosine interpolated
+    linearly between the two neighbouring view-cosine rings of the grid; one fixed linear
+    operator (3 × 576 × 452) applied to the N × 576 values. Agreement with the accurate
+    :func:`conversion_errors` (tests/test_fit.py::test_batch_errors_agree): within 15 %
+    relative or 0.01 absolute for each figure. The albedo RMSE is over 8 view cosines × RGB.
+    """
+    S = _values(source, exact)
+    T = _values(target, exact)
+    n = max(S.n, T.n)
+    if S.n not in (1, n) or T.n not in (1, n):
+        raise SmitsError(f"source/target: {S.n} and {T.n} points do not pair")
+    fs = np.broadcast_to(S.half, (n,) + S.half.shape[1:])
+    ft = np.broadcast_to(T.half, (n,) + T.half.shape[1:])
+    out = _figures(fs, ft, _batch_grid(False), render)
+    full = np.broadcast_to(S.full, (n,)) | np.broadcast_to(T.full, (n,))
+    if np.any(full):
+        idx = np.nonzero(full)[0]
+        sidx = idx if S.n > 1 else np.zeros(len(idx), int)
+        tidx = idx if T.n > 1 else np.zeros(len(idx), int)
+        sub = _figures(S.full_values(sidx), T.full_values(tidx), _batch_grid(True), render)
+        for k in out:
+            out[k][idx] = sub[k]
+    return out
+
+
+# ----------------------------------------------------------------------------- tables
+
+
+@lru_cache(maxsize=1)
+def load_tables(path=None):
+    """The fit tables (dict of arrays) from ``converters/tables/fits.npz``."""
+    path = TABLE_PATH if path is None else path
+    if not os.path.exists(path):
+        raise SmitsError(f"tables: {path} is missing; run converters/precompute_fits.py")
+    with np.load(path) as z:
+        return {k: z[k] for k in z.files}
+
+
+def _interp_idx(x, axis):
+    x = np.clip(x, axis[0], axis[-1])
+    i = np.clip(np.searchsorted(axis, x) - 1, 0, len(axis) - 2)
+    f = (x - axis[i]) / (axis[i + 1] - axis[i])
+    return i, f
+
+
+def merge_lookup(family, c_sharp, c_broad, share):
+    """(roughness, gain, residual) of the best single target lobe for two white Smits lobes."""
+    T = load_tables()
+    tab = T[f"merge_{family}"]
+    lc = np.log(T["cones"])
+    i, fi = _interp_idx(np.log(np.clip(c_sharp, T["cones"][0], T["cones"][-1])), lc)
+    j, fj = _interp_idx(np.log(np.clip(c_broad, T["cones"][0], T["cones"][-1])), lc)
+    k, fk = _interp_idx(np.asarray(share, dtype=np.float64), T["shares"])
+    out = 0.0
+    for di, wi_ in ((0, 1 - fi), (1, fi)):
+        for dj, wj in ((0, 1 - fj), (1, fj)):
+            for dk, wk in ((0, 1 - fk), (1, fk)):
+                out = out + (wi_ * wj * wk)[..., None] * tab[i + di, j + dj, k + dk]
+    # roughness interpolates in log space
+    return out[..., 0], out[..., 1], out[..., 2]
+
+
+def single_lookup(family, cone):
+    """(roughness, gain) of the best single target lobe for one white Smits lobe of ``cone`` degrees."""
+    g, k, _ = merge_lookup(family, cone, cone, np.ones_like(np.asarray(cone, dtype=np.float64)))
+    return g, k
+
+
+def cone_for_roughness(family, roughness):
+    """Inverse of :func:`single_lookup`: the Smits cone (degrees) whose best fit is ``roughness``."""
+    T = load_tables()
+    cones = T["cones"]
+    g = T[f"merge_{family}"][np.arange(len(cones)), np.arange(len(cones)), -1, 0]
+    g = np.maximum.accumulate(g)
+    lg = np.log(np.maximum(g, 1e-6))
+    r = np.log(np.clip(np.asarray(roughness, dtype=np.float64), 1e-6, None))
+    c = np.exp(np.interp(r, lg + np.arange(len(lg)) * 1e-9, np.log(cones)))
+    # extrapolate proportionally beyond the table (cone ∝ roughness for narrow lobes)
+    lo = r < lg[0]
+    c = np.where(lo, cones[0] * np.exp(r - lg[0]), c)
+    hi = r > lg[-1]
+    return np.clip(np.where(hi, cones[-1], c), K.CONE_MIN_DEGREES, K.CONE_MAX_DEGREES)
+
+
+# ----------------------------------------------------------------------------- Smits side
+
+
+def _collapse(src):
+    if isinstance(src, LobeSet):
+        return src.astype(np.float64) if src.dtype != np.float64 else src
+    if isinstance(src, SmitsParams):
+        src = Stack([Layer(src)])
+    elif isinstance(src, Layer):
+        src = Stack([src])
+    if not isinstance(src, Stack):
+        raise SmitsError(f"src: expected a usdsmits.Stack, SmitsParams or LobeSet, got {type(src).__name__}")
+    return src.collapse(dtype=np.float64)
+
+
+def _stack_of(src):
+    if isinstance(src, SmitsParams):
+        return Stack([Layer(src)])
+    if isinstance(src, Layer):
+        return Stack([src])
+    return src if isinstance(src, Stack) else None
+
+
+def _lum(c):
+    return np.asarray(c, dtype=np.float64) @ np.asarray(K.LUMINANCE_REC709)
+
+
+def _descriptors(src):
+    """Front reflected lobes of the collapsed source, per point."""
+    ls = _collapse(src)
+    P = ls.n_points
+    z3 = np.zeros((P, 3))
+
+    def bc(x, shape):
+        return np.ascontiguousarray(np.broadcast_to(np.asarray(x, dtype=np.float64), shape))
+
+    d = ls.lobes.get(LY.DIFFUSE)
+    D = (bc(d.cperp, (P, 3)), bc(d.cpar, (P, 3))) if d is not None else (z3, z3)
+    hl = []
+    aniso = np.zeros(P, dtype=bool)
+    for slot in LY.SPECULAR + LY.REFLECTION:
+        lobe = ls.lobes.get(slot)
+        if lobe is None:
+            continue
+        pt, pb = bc(lobe.p_t, (P,)), bc(lobe.p_b, (P,))
+        aniso |= np.abs(np.log(pt / pb)) > 1e-6
+        cone = K.exponent_to_cone(np.sqrt(pt * pb))
+        cat = "S" if slot in LY.SPECULAR else "R"
+        en = np.broadcast_to(lobe_energy(lobe, cat), (P,))
+        hl.append(dict(cperp=bc(lobe.cperp, (P, 3)), cpar=bc(lobe.cpar, (P, 3)), cone=bc(cone, (P,)),
+                       energy=np.array(en, dtype=np.float64),
+                       normal=bc(lobe.normal, (P, 3))))
+    trans = np.zeros((P, 3))
+    for slot in (LY.TRANSMITTED_DIFFUSE,) + LY.TRANSMITTED_SPECULAR + LY.REFRACTION:
+        lobe = ls.lobes.get(slot)
+        if lobe is not None:
+            trans += bc(lobe.cperp + (lobe.cpar - lobe.cperp) / 21.0, (P, 3))
+    return dict(P=P, D=D, H=hl, aniso=aniso, trans=trans, lobeset=ls,
+                emission=bc(ls.emission, (P, 3)), opacity=bc(ls.opacity, (P,)))
+
+
+def _stack_scalars(src, P):
+    """Presence-weighted scalars of a stack's layers for the parts the lobes cannot tell
+    (metallic share, transmission, thin, transmission color), per point."""
+    st = _stack_of(src)
+    out = dict(metallic=None, transmission=np.zeros(P), transmission_color=np.ones((P, 3)), thin=np.zeros(P, bool),
+               diffuse_normal=False, normal=False, coat_color=np.ones((P, 3)), specular_tint=False)
+    if st is None:
+        return out
+    m = None
+    t = np.zeros(P)
+    tc = np.ones((P, 3))
+    for k, layer in enumerate(st.layers):
+        b = layer.params.broadcast(P)
+        a = np.broadcast_to(layer.presence, (P,)) if k else np.ones(P)
+        if layer.mode == "coat" and k:
+            out["coat_color"] = out["coat_color"] * (1 - a[:, None] + a[:, None] * b["transmission_color"])
+            continue
+        mm = np.asarray(b["metallic"], dtype=np.float64)
+        m = mm if m is None else a * mm + (1 - a) * m
+        tt = b["transmission"] * (1 - b["metallic"])
+        t = a * tt + (1 - a) * t
+        tc = a[:, None] * b["transmission_color"] + (1 - a[:, None]) * tc
+        out["thin"] = out["thin"] | (np.asarray(b["thin"]) & (tt > 0))
+        if np.any(np.abs(b["specular_tint"] - b["specular_tint"].mean(1, keepdims=True)) > 0.05) or \
+                np.any(np.abs(b["reflection_tint"] - b["reflection_tint"].mean(1, keepdims=True)) > 0.05):
+            out["specular_tint"] = True
+        if layer.diffuse_normal is not None:
+            out["diffuse_normal"] = True
+        if layer.normal is not None and k:
+            out["normal"] = True
+    out.update(metallic=m, transmission=t, transmission_color=tc)
+    return out
+
+
+def _achromatic(c, tol=0.08):
+    mx = c.max(1)
+    return (mx - c.min(1)) <= tol * np.maximum(mx, 1e-9)
+
+
+def _merge_group(lobes, family, P):
+    """Merge a list of highlight descriptors into one target lobe: (roughness, gain-applied C⊥, C∥, residual)."""
+    if not lobes:
+        z = np.zeros((P, 3))
+        return np.full(P, 0.5), z, z, np.zeros(P), np.zeros(P)
+    order = sorted(lobes, key=lambda d: float(np.mean(d["cone"])))
+    cur = dict(order[0])
+    res = np.zeros(P)
+    g, k = single_lookup(family, cur["cone"])
+    for nxt in order[1:]:
+        ea, eb = cur["energy"], nxt["energy"]
+        tot = ea + eb
+        sharp_is_a = cur["cone"] <= nxt["cone"]
+        cs = np.where(sharp_is_a, cur["cone"], nxt["cone"])
+        cb = np.where(sharp_is_a, nxt["cone"], cur["cone"])
+        es = np.where(sharp_is_a, ea, eb)
+        share = np.where(tot > 0, es / np.where(tot > 0, tot, 1), 0.5)
+        g, k, r = merge_lookup(family, cs, cb, share)
+        res = np.maximum(res, r)
+        cperp = cur["cperp"] + nxt["cperp"]
+        cpar = cur["cpar"] + nxt["cpar"]
+        # equivalent single Smits lobe: cone of the same fitted roughness, energy rescaled
+        c_eq = cone_for_roughness(family, g)
+        _, k_eq = single_lookup(family, c_eq)
+        scale = k / np.maximum(k_eq, 1e-9)
+        cur = dict(cperp=cperp * scale[:, None], cpar=cpar * scale[:, None], cone=c_eq, energy=tot * scale)
+        k = k_eq
+    return g, cur["cperp"] * k[:, None], cur["cpar"] * k[:, None], res, cur["energy"]
+
+
+def _assign(desc, family):
+    """Split the highlights into (coat group, base group) per the module notes."""
+    P = desc["P"]
+    H = desc["H"]
+    if len(H) < 2:
+        return None, H, np.zeros(P, bool)
+    order = sorted(range(len(H)), key=lambda i: float(np.mean(H[i]["cone"])))
+    sharp = H[order[0]]
+    rest = [H[i] for i in order[1:]]
+    _, _, _, res_all, _ = _merge_group(H, family, P)
+    tot = sum(h["energy"] for h in H)
+    ok = (_achromatic(sharp["cperp"]) & _achromatic(sharp["cpar"]) & (res_all > COAT_SPLIT)
+          & (sharp["energy"] > 0.02 * tot))
+    return sharp, rest, ok
+
+
+def _where_lobe(mask, a, b):
+    return (np.where(mask, a[0], b[0]), np.where(mask[:, None], a[1], b[1]), np.where(mask[:, None], a[2], b[2]))
+
+
+def _highlights(desc, family):
+    """Per point: base lobe (g, F0, F90), coat lobe (g, F0, F90, use), merge residual."""
+    P = desc["P"]
+    sharp, rest, use = _assign(desc, family)
+    gA, pA, qA, rA, _ = _merge_group(desc["H"], family, P)
+    if sharp is None or not np.any(use):
+        z = np.zeros((P, 3))
+        return (gA, pA, qA), (np.full(P, 0.01), z, z), np.zeros(P, bool), rA
+    gB, pB, qB, rB, _ = _merge_group(rest, family, P)
+    gc, kc = single_lookup(family, sharp["cone"])
+    coat = (gc, sharp["cperp"] * kc[:, None], sharp["cpar"] * kc[:, None])
+    base = _where_lobe(use, (gB, pB, qB), (gA, pA, qA))
+    z = np.zeros((P, 3))
+    coat = _where_lobe(use, coat, (np.full(P, 0.01), z, z))
+    return base, coat, use, np.where(use, rB, rA)
+
+
+def _common_dropped(desc, sc, dropped, has_transmission=False, has_thin=False):
+    if np.any(desc["aniso"]):
+        dropped.add("anisotropy")
+    if np.any(_lum(desc["trans"]) > 1e-3):
+        if not has_transmission:
+            dropped.add("transmission")
+        elif np.any(np.abs(sc["transmission_color"] - sc["transmission_color"].mean(1, keepdims=True)) > 1e-3) \
+                and not has_transmission:
+            dropped.add("transmission_color")
+    if np.any(sc["thin"]) and not has_thin:
+        dropped.add("thin")
+    if sc["diffuse_normal"]:
+        dropped.add("diffuse_normal")
+    if sc["normal"]:
+        dropped.add("normal")
+    if sc["specular_tint"]:
+        dropped.add("specular_tint")
+
+
+# Fresnel moments of t = (1 − cosθ)^5 under the cosine-weighted hemisphere
+_ET, _ET2 = 1.0 / 21.0, 1.0 / 66.0
+
+
+def _schlick_fit_error(a, b, a2, b2):
+    da, db = a - a2, b - b2
+    return da * da * (1 - 2 * _ET + _ET2) + 2 * da * db * (_ET - _ET2) + db * db * _ET2
+
+
+def smits_to_preview(src, exact=True):
+    """Fitted UsdPreviewSurface parameters (N points) and the dropped features.
+
+    ``exact``: fit Storm's shader (default) or the textbook model (family ``ggx``).
+    """
+    family = "storm" if exact else "ggx"
+    desc = _descriptors(src)
+    P = desc["P"]
+    sc = _stack_scalars(src, P)
+    dropped = set()
+    (g, f0, f90), (gc, cf0, cf90), use_coat, res = _highlights(desc, family)
+    T = load_tables()
+    a1, a2 = T[f"preview_diffuse_{family}"]
+    Dp, Dq = desc["D"]
+    f0c = np.clip(f0, 0.0, 1.0)
+    dc_spec = np.clip((a1 * Dp + a2 * Dq) / np.maximum(1.0 - f0c, 0.01), 0.0, None)
+    # metallic workflow (F0 = F90 = diffuseColor, no diffuse) where it fits better
+    metal_dc = np.clip(f0 * (1 - _ET) + f90 * _ET, 0.0, 1.0)
+    err_spec = _lum(_schlick_fit_error(f0, f90, f0c, np.ones_like(f90)))
+    err_metal = _lum(_schlick_fit_error(f0, f90, metal_dc, metal_dc)) + _lum(a1 * Dp + a2 * Dq) ** 2
+    metal_wf = err_metal < err_spec
+    dc = np.where(metal_wf[:, None], metal_dc, dc_spec)
+    # clearcoat: weight scales the whole lobe, ior gives its F0 (in the specular workflow ior only
+    # affects the clearcoat; in the metallic workflow at metallic = 1 it does not matter)
+    cc = np.clip(_lum(cf90), 0.0, 1.0)
+    ratio = np.clip(_lum(cf0) / np.maximum(_lum(cf90), 1e-9), 0.0, 0.95)
+    sq = np.sqrt(ratio)
+    ior = np.where(use_coat & (cc > 0), (1 + sq) / np.maximum(1 - sq, 1e-3), 1.5)
+    ior = np.where(metal_wf | use_coat, ior, 1.5)
+    # ior also sets the metallic workflow's dielectric F0: irrelevant at metallic 1
+    out = PreviewSurfaceParams(
+        diffuse_color=dc, use_specular_workflow=(~metal_wf).astype(int), specular_color=f0c,
+        metallic=metal_wf.astype(np.float64), roughness=np.clip(g, 0.0, 1.0),
+        clearcoat=np.where(use_coat, cc, 0.0), clearcoat_roughness=np.clip(np.where(use_coat, gc, 0.01), 0, 1),
+        ior=np.maximum(ior, 1.0001), emissive_color=desc["emission"], opacity=np.clip(desc["opacity"], 0, 1),
+        opacity_mode="presence" if np.any(desc["opacity"] < 1) else "transparent")
+    _common_dropped(desc, sc, dropped)
+    hl_energy = _lum(f0 * (1 - _ET) + f90 * _ET)
+    if np.any((~metal_wf) & (np.abs(_lum(f90) - 1.0) > 0.25) & (hl_energy > 0.01)):
+        dropped.add("fresnel_grazing")
+    if np.any(metal_wf & (_lum(f90 - f0) > 0.1)):
+        dropped.add("fresnel_grazing")
+    if np.any(metal_wf & (_lum(a1 * Dp + a2 * Dq) > 0.02)):
+        dropped.add("diffuse_under_metal")
+    if np.any(res > COAT_SPLIT):
+        dropped.add("highlight_lobes")
+    if np.any(use_coat & ~_achromatic(cf0)):
+        dropped.add("clearcoat_fresnel")
+    if np.any(np.abs(sc["coat_color"] - 1) > 0.02):
+        dropped.add("coat_tint")
+    if np.any(~metal_wf & ~_achromatic(f90, 0.15) & (hl_energy > 0.01)):
+        dropped.add("fresnel_chroma")
+    return out, sorted(dropped)
+
+
+def _avg_one_minus(E_fn, n=16):
+    x, w = np.polynomial.legendre.leggauss(n)
+    mu = 0.5 * (x + 1)
+    w = 0.5 * w
+    return mu, w
+
+
+_GLMU, _GLW = _avg_one_minus(None)
+# diffuse basis moments: Smits diffuse ⊥ part ∝ g(μo)g(μi)μi/π, ∥ part ∝ μi/π, target ∝ t(μo)μi/π;
+# with the azimuth integral done, <u, v> = ∫∫ u v dμi dμo over 2π μi-weighted ... (plain L2)
+_G = 1 - (1 - _GLMU) ** 5
+_I_GG = np.sum(_GLW * _G * _GLMU ** 2)   # ∫ g(μ) μ² dμ
+_I_G1 = np.sum(_GLW * _GLMU ** 2)
+
+
+def _diffuse_coeffs(tmu):
+    """Linear map (a⊥, a∥) of the Smits diffuse (C⊥, C∥) to a target diffuse whose shape is
+    t(μo)·μi/π (t per point on the GL μo nodes), by L2 projection: (P,), (P,)."""
+    num1 = (tmu * _G) @ _GLW * _I_GG
+    num2 = tmu @ _GLW * _I_G1
+    den = (tmu * tmu) @ _GLW * _I_G1
+    return num1 / den, num2 / den
+
+
+def _invert_monotone(fn, target, lo, hi, iters=40):
+    a = np.full_like(target, lo, dtype=np.float64)
+    b = np.full_like(target, hi, dtype=np.float64)
+    for _ in range(iters):
+        m = 0.5 * (a + b)
+        up = fn(m) < target
+        a = np.where(up, m, a)
+        b = np.where(up, b, m)
+    return 0.5 * (a + b)
+
+
+def _metal_share(desc, sc, f0, f90):
+    m = sc["metallic"]
+    if m is None:
+        m = np.clip((_lum(f0) / np.maximum(_lum(f90), 1e-9) - 0.1) / 0.4, 0, 1)
+    return np.clip(m, 0.0, 1.0)
+
+
+def _mx_fit(src, model_name):
+    """Shared OpenPBR / Standard Surface fit: a dict of target fields and the dropped set."""
+    desc = _descriptors(src)
+    P = desc["P"]
+    sc = _stack_scalars(src, P)
+    dropped = set()
+    (g, f0, f90), (gc, cf0, cf90), use_coat, res = _highlights(desc, "mx")
+    m = _metal_share(desc, sc, f0, f90)
+    Dp, Dq = desc["D"]
+    cw = np.where(use_coat, np.clip(_lum(cf90), 0, 1), 0.0)
+    cratio = np.clip(_lum(cf0) / np.maximum(_lum(cf90), 1e-9), 1e-4, 0.9)
+    coat_ior = np.where(use_coat, mf.f0_to_ior(cratio), 1.5)
+    gc = np.where(use_coat, gc, 0.1)
+    # the coat takes 1 − cw·E_c(μo) from everything below: undo its average on the base colors
+    Ec = np.stack([mf.diel_albedo(np.full(P, mu), np.clip(gc, 0, 1), coat_ior) for mu in _GLMU], 1)
+    coat_t = 1 - cw[:, None] * Ec  # (P, nmu)
+    coat_avg = 2 * (coat_t * _GLMU) @ _GLW
+    f0 = f0 / coat_avg[:, None]
+    f90 = f90 / coat_avg[:, None]
+    # highlight: metal share m with base F0 = C⊥/C∥ and weight from C∥; dielectric share with ior
+    hl_ratio = f0 / np.maximum(f90, 1e-9)
+    sw_lum = _lum(f90)
+    metal_color = np.clip(hl_ratio, 0, 1)
+    diel_ratio = np.clip(_lum(f0) / np.maximum(_lum(f90), 1e-9), 1e-4, 0.9)
+    eta_d = mf.f0_to_ior(np.where(m >= 0.5, 0.04, diel_ratio))
+    rough = np.clip(g, 0.0, 1.0)
+    # diffuse under the dielectric specular (albedo scaling 1 − w·E(μo)) and the coat
+    E = np.stack([mf.diel_albedo(np.full(P, mu), rough, eta_d) for mu in _GLMU], 1)
+    spec_w = np.clip(np.where(m >= 0.5, 1.0, _lum(f90)), 0, 1) if model_name == "ss" else 1.0
+    tmu = (1 - spec_w * E if model_name == "ss" else 1 - E) * coat_t
+    a1, a2 = _diffuse_coeffs(tmu)
+    diff = np.clip(a1[:, None] * Dp + a2[:, None] * Dq, 0, None)
+    one_m = np.maximum((1 - m) * (1 - np.clip(sc["transmission"], 0, 0.999)), 1e-6)
+    diel_color = np.clip(diff / one_m[:, None], 0, 1)
+    if model_name == "ss":
+        metal_color = np.clip(f0, 0, 1)
+    em = m * _lum(f0 * (1 - _ET) + f90 * _ET)
+    ed = (1 - m) * _lum(diff)
+    wm = em / np.maximum(em + ed, 1e-12)
+    wm = np.where(m >= 1 - 1e-9, 1.0, np.where(m <= 1e-9, 0.0, wm))
+    base_color = wm[:, None] * metal_color + (1 - wm[:, None]) * diel_color
+    if np.any((m > 0.01) & (m < 0.99) & (np.abs(metal_color - diel_color).max(1) > 0.1) & (ed > 0.01)):
+        dropped.add("diffuse_under_metal")
+    spec_color = np.where((m >= 0.5)[:, None], np.clip(f90 / np.maximum(f90.max(1, keepdims=True), 1e-9), 0, 1),
+                          np.clip(f90, 0, 1))
+    out = dict(m=m, base_color=base_color, rough=rough, eta=eta_d, sw=np.where(m >= 0.5, sw_lum / np.maximum(m, 1e-6)
+               * 0 + sw_lum, 1.0), spec_color=spec_color, cw=cw, coat_ior=coat_ior, gc=np.clip(gc, 0, 1), f90=f90,
+               use_coat=use_coat)
+    _common_dropped(desc, sc, dropped, has_transmission=True, has_thin=True)
+    if np.any(res > COAT_SPLIT):
+        dropped.add("highlight_lobes")
+    if np.any(np.abs(sc["coat_color"] - 1) > 0.02) and model_name == "none":
+        dropped.add("coat_tint")
+    return desc, sc, out, dropped
+
+
+def smits_to_openpbr(src):
+    """Fitted OpenPBR Surface parameters (N points) and the dropped features."""
+    desc, sc, q, dropped = _mx_fit(src, "openpbr")
+    P = desc["P"]
+    cw = q["cw"]
+    # base roughness widened by the coat: r_eff = mix(r, (2 rc⁴ + r⁴)^¼, cw) → invert
+    rc = q["gc"]
+    r_eff = q["rough"]
+    widen = lambda r: r + (np.minimum(1, 2 * rc ** 4 + r ** 4) ** 0.25 - r) * cw  # noqa: E731
+    rs = np.where(cw > 0, _invert_monotone(widen, r_eff, 0.0, 1.0), r_eff)
+    # specular IOR is made relative to the coat: η = mix(s, max(s/c, c/s), cw) → invert for s
+    c = q["coat_ior"]
+    rel = lambda s: s + (np.maximum(s / c, c / s) - s) * cw  # noqa: E731
+    target_eta = np.maximum(q["eta"], 1.0001)
+    s_ior = np.where(cw > 0, _invert_monotone(rel, target_eta, np.maximum(c, 1.0001), 6.0), target_eta)
+    metal = q["m"] >= 0.5
+    out = OpenPBRParams(
+        base_weight=1.0, base_color=np.clip(q["base_color"], 0, 1), base_metalness=q["m"],
+        specular_weight=np.where(metal, np.clip(q["f90"].max(1), 0, None), 1.0),
+        specular_color=q["spec_color"], specular_roughness=np.clip(rs, 0, 1), specular_ior=s_ior,
+        transmission_weight=np.clip(sc["transmission"], 0, 1), transmission_color=np.clip(sc["transmission_color"], 0, 1),
+        coat_weight=cw, coat_color=np.clip(sc["coat_color"], 0, 1), coat_roughness=rc, coat_ior=q["coat_ior"],
+        coat_darkening=0.0, emission_luminance=np.where(desc["emission"].max(1) > 0, 1.0, 0.0),
+        emission_color=desc["emission"], geometry_opacity=np.clip(desc["opacity"], 0, 1),
+        geometry_thin_walled=sc["thin"])
+    return out, sorted(dropped)
+
+
+def smits_to_standard_surface(src):
+    """Fitted Standard Surface parameters (N points) and the dropped features."""
+    desc, sc, q, dropped = _mx_fit(src, "ss")
+    metal = q["m"] >= 0.5
+    f90 = q["f90"]
+    out = StandardSurfaceParams(
+        base=1.0, base_color=np.clip(q["base_color"], 0, 1), metalness=q["m"],
+        specular=np.where(metal, 1.0, np.clip(_lum(f90), 0, 1)),
+        specular_color=np.where(metal[:, None], np.clip(f90, 0, 1),
+                                np.clip(f90 / np.maximum(_lum(f90)[:, None], 1e-9), 0, 1)),
+        specular_roughness=q["rough"], specular_IOR=q["eta"],
+        transmission=np.clip(sc["transmission"], 0, 1), transmission_color=np.clip(sc["transmission_color"], 0, 1),
+        coat=q["cw"], coat_color=np.clip(sc["coat_color"], 0, 1), coat_roughness=q["gc"], coat_IOR=q["coat_ior"],
+        emission=np.where(desc["emission"].max(1) > 0, 1.0, 0.0), emission_color=desc["emission"],
+        opacity=np.repeat(np.clip(desc["opacity"], 0, 1)[:, None], 3, 1), thin_walled=sc["thin"])
+    return out, sorted(dropped)
+
+
+# ----------------------------------------------------------------------------- copy baselines
+
+
+def _copy_fields(src):
+    st = _stack_of(src)
+    if st is None:
+        raise SmitsError("src: the value-copy baseline needs a Stack or SmitsParams")
+    n = max([l.params.n_points for l in st.layers] + [np.asarray(l.presence).reshape(-1).shape[0] for l in st.layers])
+    color = rough = metal = None
+    coat_w = np.zeros(n)
+    coat_r = np.full(n, 0.01)
+    for k, layer in enumerate(st.layers):
+        b = layer.params.broadcast(n)
+        a = np.broadcast_to(layer.presence, (n,)) if k else np.ones(n)
+        if layer.mode == "coat" and k:
+            coat_w = np.maximum(coat_w, a)
+            coat_r = b["roughness"]
+            continue
+        if color is None:
+            color, rough, metal = b["color"], b["roughness"], b["metallic"]
+        else:
+            color = a[:, None] * b["color"] + (1 - a[:, None]) * color
+            rough = a * b["roughness"] + (1 - a) * rough
+            metal = a * b["metallic"] + (1 - a) * metal
+    return np.clip(color, 0, 1), rough, metal, coat_w, coat_r, st
+
+
+def copy_to_preview(src):
+    """Value copy: color → diffuseColor, roughness → roughness, metallic → metallic; coat → clearcoat."""
+    color, rough, metal, cw, cr, st = _copy_fields(src)
+    return PreviewSurfaceParams(diffuse_color=color, roughness=rough, metallic=metal, clearcoat=cw,
+                                clearcoat_roughness=cr, emissive_color=st.emissive_color)
+
+
+def copy_to_openpbr(src):
+    """Value copy: color → base_color, roughness → specular_roughness, metallic → base_metalness."""
+    color, rough, metal, cw, cr, st = _copy_fields(src)
+    return OpenPBRParams(base_color=color, specular_roughness=rough, base_metalness=metal, coat_weight=cw,
+                         coat_roughness=cr)
+
+
+def copy_to_standard_surface(src):
+    """Value copy: color → base_color, roughness → specular_roughness, metallic → metalness."""
+    color, rough, metal, cw, cr, st = _copy_fields(src)
+    return StandardSurfaceParams(base_color=color, specular_roughness=rough, metalness=metal, coat=cw,
+                                 coat_roughness=cr)
+
+
+# ----------------------------------------------------------------------------- target → Smits
+
+
+def _natural_curve(family, n=101):
+    """Fitted target roughness of a neutral Smits layer's two highlights over ρ ∈ [0, 1]."""
+    rho = np.linspace(0, 1, n)
+    cs = K.specular_cone_degrees(rho)
+    cr = K.reflection_cone_degrees(rho)
+    w = K.reflection_weight(rho)
+    g, k, _ = merge_lookup(family, cr, cs, w)
+    return rho, np.maximum.accumulate(g)
+
+
+def _smits_layer(family, g, f0, f90, diffuse_target, tmu_fn, coat=None):
+    """One Smits layer whose forward fit returns (g, F0, F90, diffuse) — see :func:`preview_to_smits`.
+
+    ``g``: target base roughness; ``f0``/``f90``: target base Fresnel colors (P, 3);
+    ``diffuse_target``: the target diffuse color the forward map should return; ``tmu_fn(F0)``:
+    the target diffuse shape t(μo) on the GL nodes for the forward diffuse map (None: Preview's
+    table constants); ``coat``: optional (gc, cw, cf0_ratio) for a second, sharp white lobe.
+    """
+    P = g.shape[0]
+    rho_tab, g_tab = _natural_curve(family)
+    rho = np.interp(g, g_tab + np.arange(len(g_tab)) * 1e-9, rho_tab)
+    has_coat = coat is not None and np.any(coat[1] > 0)
+    if has_coat:
+        rho = np.where(coat[1] > 0, np.clip(rho, 0.15, 0.45), rho)
+    r = rho * rho
+    w = K.reflection_weight(rho)
+    cone = cone_for_roughness(family, g)
+    _, kb = single_lookup(family, cone)
+    use_refl = (w >= 0.5)
+    if has_coat:
+        use_refl = np.where(coat[1] > 0, False, use_refl)
+    size_s = cone / K.specular_cone_degrees(rho)
+    size_r = cone / K.reflection_cone_degrees(rho)
+    # Fresnel: C⊥s/C∥s from the ratio, tint carries the color of F90
+    ratio = f0 / np.maximum(f90, 1e-9)
+    metal = _lum(ratio) > 0.25
+    tint = np.clip(f90, 0, None)
+    fns = np.clip(_lum(ratio), 0, None) / K.DIELECTRIC_REFLECTANCE
+    color_metal = np.clip(ratio, 0, 1)
+    share_s = np.where(use_refl, 0.0, 1.0)
+    lobe_w = (1 - r) * np.where(use_refl, w, 1 - w)
+    scale = 1.0 / np.maximum(lobe_w * kb, 1e-9)
+    spec_scale = np.where(use_refl, 0.0, scale)
+    refl_scale = np.where(use_refl, scale, 0.0)
+    refl_size = np.where(use_refl, size_r, 1.0)
+    refl_tint = tint.copy()
+    if has_coat:
+        gc, cw, cratio = coat
+        ccone = cone_for_roughness(family, gc)
+        _, kc = single_lookup(family, ccone)
+        on = cw > 0
+        refl_size = np.where(on, ccone / K.reflection_cone_degrees(rho), refl_size)
+        # coat lobe colors: C⊥ = wR·rs·rt·C⊥s, C∥ = wR·rs·rt·fgs; the ratio is shared with the base
+        cr_scale = cw / np.maximum((1 - r) * w * kc, 1e-9)
+        base_ratio = np.where(metal, 1.0, np.clip(_lum(ratio), 1e-6, None))
+        refl_scale = np.where(on, cr_scale, refl_scale)
+        refl_tint = np.where(on[:, None], np.ones((P, 3)) * np.where(metal, 1.0, 1.0)[:, None], refl_tint)
+        del base_ratio
+    # diffuse: Smits (C⊥d, C∥d) = ds·color·((1−r)(1−C⊥d)², r); the forward map returns a⊥C⊥ + a∥C∥ (/ norm)
+    c_perp_d = np.where(metal, 1.0, np.clip(K.DIELECTRIC_REFLECTANCE * fns, 0, 1))
+    color = np.where(metal[:, None], color_metal, np.clip(diffuse_target, 0, None))
+    basis = ((1 - r) * (1 - c_perp_d) ** 2, r)
+    a1, a2, norm = tmu_fn(np.clip(f0, 0, 1))
+    denom = a1 * basis[0][:, None] + a2 * basis[1][:, None]
+    want = diffuse_target * norm
+    got = color * denom
+    ds = np.where(_lum(got) > 1e-9, _lum(want) / np.maximum(_lum(got), 1e-12), 0.0)
+    params = SmitsParams(
+        color=color, roughness=rho, metallic=metal.astype(np.float64), diffuse_scale=ds,
+        specular_scale=spec_scale, reflection_scale=refl_scale, specular_tint=np.clip(tint, 0, None),
+        reflection_tint=np.clip(refl_tint, 0, None), specular_size=np.where(use_refl, 1.0, size_s),
+        reflection_size=refl_size, fresnel_normal_scale=np.where(metal, 1.0, fns), fresnel_grazing_scale=1.0)
+    return params, metal
+
+
+def preview_to_smits(params, exact=True):
+    """A one-layer Smits :class:`usdsmits.Stack` (N points) whose fit back to UsdPreviewSurface
+    returns ``params``, and the dropped features.
+
+    The base specular becomes one Smits highlight (specular or reflection lobe, whichever the
+    roughness naturally favours; the other is scaled to 0) with its cone from the inverse of the
+    single-lobe table, the clearcoat the reflection lobe of the same layer (roughness kept in
+    [0.15, 0.45] so both lobes exist), the diffuse the diffuse lobe with ``diffuse_scale`` making the
+    forward linear map exact. Intermediate metallic values (0 < m < 1) are approximated by the
+    Smits layer's own metallic blend.
+    """
+    if not isinstance(params, PreviewSurfaceParams):
+        raise SmitsError(f"params: expected PreviewSurfaceParams, got {type(params).__name__}")
+    family = "storm" if exact else "ggx"
+    P = params.n_points
+    p = params.broadcast(P)
+    dc = np.asarray(p["diffuse_color"], dtype=np.float64)
+    m = np.asarray(p["metallic"], dtype=np.float64)
+    spec_wf = np.asarray(p["use_specular_workflow"], dtype=bool)
+    R = (1 - p["ior"]) / (1 + p["ior"])
+    R2 = (R * R)[:, None]
+    sc = 1 + (dc - 1) * m[:, None]
+    f0 = np.where(spec_wf[:, None], p["specular_color"], R2 * sc + (sc - R2 * sc) * m[:, None])
+    f90 = np.where(spec_wf[:, None], 1.0, sc)
+    diffuse = np.where(spec_wf[:, None], dc, dc * (1 - m[:, None]))
+    T = load_tables()
+    a1, a2 = T[f"preview_diffuse_{family}"]
+
+    def tmu(f0c):
+        return a1, a2, np.maximum(1 - f0c, 0.01)
+
+    coat = (np.asarray(p["clearcoat_roughness"], np.float64), np.asarray(p["clearcoat"], np.float64), None)
+    layer, metal = _smits_layer(family, np.asarray(p["roughness"], np.float64), f0, f90, diffuse, tmu, coat)
+    dropped = set()
+    if np.any((m > 0.01) & (m < 0.99) & ~spec_wf):
+        dropped.add("metallic_blend")
+    if np.any((np.asarray(p["clearcoat"]) > 0) & metal):
+        dropped.add("clearcoat_fresnel")
+    if np.any(np.asarray(p["occlusion"]) < 1):
+        dropped.add("occlusion")
+    opacity = np.asarray(p["opacity"], np.float64)
+    stack = Stack([Layer(layer)], emissive_color=p["emissive_color"], opacity=opacity,
+                  opacity_threshold=float(np.max(p["opacity_threshold"])))
+    return stack, sorted(dropped)
+
+
+def _mx_to_smits(q, family, tmu_fn, coat, dropped, emission, opacity, transmission=None):
+    layer, metal = _smits_layer(family, q["g"], q["f0"], q["f90"], q["diffuse"], tmu_fn, coat)
+    if transmission is not None:
+        t, tcol, thin = transmission
+        t = np.where(metal, 0.0, np.clip(t, 0, 1))
+        ds = layer.diffuse_scale / np.maximum(1 - t, 1e-3)
+        layer = layer.replace(transmission=t, transmission_color=tcol, thin=thin, diffuse_scale=np.where(t < 0.999, ds, 0))
+    stack = Stack([Layer(layer)], emissive_color=emission, opacity=opacity)
+    return stack, sorted(dropped)
+
+
+def openpbr_to_smits(params):
+    """A one-layer Smits Stack (N points) for OpenPBR ``params`` (inverse of :func:`smits_to_openpbr`
+    for the parameters that function produces), and the dropped features."""
+    if not isinstance(params, OpenPBRParams):
+        raise SmitsError(f"params: expected OpenPBRParams, got {type(params).__name__}")
+    from .openpbr import _derived
+
+    qd, P = _derived(params)
+    metal = qd["base_metalness"]
+    bc = qd["base_weight"][:, None] * qd["base_color"]
+    cw = qd["coat_weight"]
+    # the coat's average transmission, as the forward fit divides it out
+    Ec = np.stack([mf.diel_albedo(np.full(P, mu), qd["coat_roughness"], qd["coat_ior"]) for mu in _GLMU], 1)
+    coat_t = 1 - cw[:, None] * Ec
+    coat_avg = 2 * (coat_t * _GLMU) @ _GLW
+    f0_d = mf.ior_to_f0(qd["eta"])
+    is_metal = metal >= 0.5
+    sw = qd["specular_weight"]
+    f0 = np.where(is_metal[:, None], bc * sw[:, None], (qd["specular_color"] * f0_d[:, None]))
+    f90 = np.where(is_metal[:, None], sw[:, None] * qd["specular_color"], qd["specular_color"])
+    f0 = f0 * coat_avg[:, None]
+    f90 = f90 * coat_avg[:, None]
+    rough = qd["r_spec"]
+    E = np.stack([mf.diel_albedo(np.full(P, mu), rough, np.where(is_metal, 1.5, qd["eta"])) for mu in _GLMU], 1)
+    tm = (1 - E) * coat_t
+
+    def tmu(_f0):
+        a1, a2 = _diffuse_coeffs(tm)
+        return a1[:, None], a2[:, None], 1.0
+
+    diffuse = np.where(is_metal[:, None], 0.0, bc * (1 - metal)[:, None] * (1 - qd["transmission_weight"])[:, None])
+    dropped = set()
+    if np.any((metal > 0.01) & (metal < 0.99)):
+        dropped.add("metallic_blend")
+    if np.any(qd["base_diffuse_roughness"] > 0):
+        dropped.add("base_diffuse_roughness")
+    if np.any((cw > 0) & (qd["coat_darkening"] > 0)):
+        dropped.add("coat_darkening")
+    if np.any(np.abs(qd["coat_color"] - 1) > 1e-3):
+        dropped.add("coat_tint")
+    coat = (qd["coat_roughness"], cw * 1.0, None)
+    qq = dict(g=np.clip(rough, 0, 1), f0=f0, f90=f90, diffuse=diffuse)
+    return _mx_to_smits(qq, "mx", tmu, coat, dropped, qd["emission_luminance"][:, None] * qd["emission_color"],
+                        qd["geometry_opacity"],
+                        (qd["transmission_weight"], np.maximum(qd["transmission_color"], 0), qd["thin"] > 0))
+
+
+def standard_surface_to_smits(params):
+    """A one-layer Smits Stack (N points) for Standard Surface ``params``, and the dropped features."""
+    if not isinstance(params, StandardSurfaceParams):
+        raise SmitsError(f"params: expected StandardSurfaceParams, got {type(params).__name__}")
+    from .standard_surface import _derived
+
+    qd, P = _derived(params)
+    metal = qd["metalness"]
+    bc = qd["base"][:, None] * qd["base_color"]
+    cw = qd["coat"]
+    Ec = np.stack([mf.diel_albedo(np.full(P, mu), qd["coat_roughness"], qd["coat_IOR"]) for mu in _GLMU], 1)
+    coat_t = 1 - cw[:, None] * Ec
+    coat_avg = 2 * (coat_t * _GLMU) @ _GLW
+    is_metal = metal >= 0.5
+    f0_d = mf.ior_to_f0(qd["eta"])
+    sw = qd["specular"]
+    f0 = np.where(is_metal[:, None], bc, sw[:, None] * qd["specular_color"] * f0_d[:, None])
+    f90 = np.where(is_metal[:, None], sw[:, None] * qd["specular_color"], sw[:, None] * qd["specular_color"])
+    f0 = f0 * coat_avg[:, None]
+    f90 = f90 * coat_avg[:, None]
+    rough = qd["r_main"]
+    E = np.stack([mf.diel_albedo(np.full(P, mu), rough, qd["eta"]) for mu in _GLMU], 1)
+    tm = (1 - sw[:, None] * E) * coat_t
+
+    def tmu(_f0):
+        a1, a2 = _diffuse_coeffs(tm)
+        return a1[:, None], a2[:, None], 1.0
+
+    diffuse = np.where(is_metal[:, None], 0.0, bc * (1 - qd["transmission"])[:, None])
+    dropped = set()
+    if np.any((metal > 0.01) & (metal < 0.99)):
+        dropped.add("metallic_blend")
+    if np.any(qd["diffuse_roughness"] > 0):
+        dropped.add("diffuse_roughness")
+    if np.any(qd["coat_affect_color"] > 0) or np.any(np.abs(qd["coat_color"] - 1) > 1e-3):
+        dropped.add("coat_tint")
+    coat = (qd["coat_roughness"], cw * 1.0, None)
+    qq = dict(g=np.clip(rough, 0, 1), f0=f0, f90=f90, diffuse=diffuse)
+    return _mx_to_smits(qq, "mx", tmu, coat, dropped, qd["emission"][:, None] * qd["emission_color"],
+                        np.clip(qd["opacity"] @ np.array([0.2126, 0.7152, 0.0722]), 0, 1),
+                        (qd["transmission"], np.maximum(qd["transmission_color"], 0), qd["thin"] > 0))

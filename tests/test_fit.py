@@ -1,0 +1,221 @@
+"""Fitted conversions (converters/fit.py): tables, fitted vs copy, round trips, dropped features."""
+
+import os
+import sys
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+pytest.importorskip("scipy")
+
+from converters import fit as F  # noqa: E402
+from converters import precompute_fits as B  # noqa: E402
+from converters.openpbr import OpenPBRParams  # noqa: E402
+from converters.preview_surface import PreviewSurfaceParams  # noqa: E402
+from usdsmits import Layer, SmitsError, SmitsParams, Stack  # noqa: E402
+
+
+def test_tables_load_and_are_small():
+    T = F.load_tables()
+    assert os.path.getsize(F.TABLE_PATH) < 2_000_000
+    for fam in F.FAMILIES:
+        tab = T[f"merge_{fam}"]
+        assert tab.shape == (len(T["cones"]), len(T["cones"]), len(T["shares"]), 3)
+        assert np.all(np.isfinite(tab))
+        g = tab[np.arange(len(T["cones"])), np.arange(len(T["cones"])), -1, 0]
+        # a wider Smits cone fits a rougher target lobe
+        assert np.all(np.diff(g) > -1e-3)
+
+
+def test_builder_reproduces_a_slice():
+    T = F.load_tables()
+    wo, wi, W, _ = B.fit_grid()
+    for fam in ("mx", "storm"):
+        for i, j, k in ((3, 9, 2), (7, 7, 5)):
+            c = T["cones"]
+            S = B.smits_white(c[i], c[j], T["shares"][k], wo, wi)
+            g, gain, res = B.fit_lobe(fam, S, wo, wi, W)
+            assert np.allclose([g, gain, res], T[f"merge_{fam}"][i, j, k], rtol=1e-6, atol=1e-9)
+
+
+def test_identical_models_have_zero_error():
+    s = Stack([Layer(SmitsParams(color=(0.7, 0.3, 0.2), roughness=0.4))])
+    e = F.conversion_errors(s, s)
+    assert e["albedo_rmse"] < 1e-12 and e["bsdf_rel_l1"] < 1e-12 and e["sphere_rmse"] < 1e-12
+    p = PreviewSurfaceParams(diffuse_color=(0.5, 0.2, 0.1), roughness=0.5)
+    e = F.conversion_errors(p, p.replace(roughness=0.9))
+    assert e["bsdf_rel_l1"] > 0.05 and e["sphere_rmse"] > 0.01
+
+
+def _random(rng):
+    m = [0.0, 1.0][int(rng.integers(2))]
+    return Stack([Layer(SmitsParams(color=rng.uniform(0.05, 0.9, 3), roughness=float(rng.uniform(0.05, 0.9)),
+                                    metallic=m))])
+
+
+@pytest.mark.parametrize("direction", ["preview", "openpbr"])
+def test_fitted_beats_copy(direction):
+    rng = np.random.default_rng(3)
+    fit = {"preview": F.smits_to_preview, "openpbr": F.smits_to_openpbr}[direction]
+    copy = {"preview": F.copy_to_preview, "openpbr": F.copy_to_openpbr}[direction]
+    fe, ce = [], []
+    for _ in range(8):
+        s = _random(rng)
+        fe.append(F.conversion_errors(s, fit(s)[0], render=False)["bsdf_rel_l1"])
+        ce.append(F.conversion_errors(s, copy(s), render=False)["bsdf_rel_l1"])
+    assert np.mean(fe) <= 0.5 * np.mean(ce), (fe, ce)
+
+
+def test_vectorized_matches_per_point():
+    s = Stack([Layer(SmitsParams(color=[[0.8, 0.2, 0.1], [0.9, 0.6, 0.5]], roughness=[0.3, 0.6],
+                                 metallic=[0.0, 1.0]))])
+    p, _ = F.smits_to_preview(s)
+    for i in range(2):
+        one = Stack([Layer(SmitsParams(color=s.layers[0].params.color[i], roughness=s.layers[0].params.roughness[i],
+                                       metallic=s.layers[0].params.metallic[i]))])
+        q, _ = F.smits_to_preview(one)
+        assert np.allclose(np.asarray(p.roughness)[i], q.roughness)
+        assert np.allclose(np.asarray(p.diffuse_color)[i], q.diffuse_color)
+
+
+@pytest.mark.parametrize("params", [
+    PreviewSurfaceParams(diffuse_color=(0.6, 0.08, 0.05), roughness=0.35),
+    PreviewSurfaceParams(diffuse_color=(1.0, 0.77, 0.33), metallic=1.0, roughness=0.3),
+    PreviewSurfaceParams(diffuse_color=(0.05, 0.1, 0.4), roughness=0.5, clearcoat=1.0, clearcoat_roughness=0.05),
+])
+def test_preview_round_trip(params):
+    s, _ = F.preview_to_smits(params)
+    back, _ = F.smits_to_preview(s)
+    assert F.conversion_errors(params, back)["sphere_rmse"] < 0.02
+
+
+@pytest.mark.parametrize("params", [
+    OpenPBRParams(base_color=(0.6, 0.08, 0.05), specular_roughness=0.3),
+    OpenPBRParams(base_color=(1.0, 0.77, 0.33), base_metalness=1.0, specular_roughness=0.3),
+])
+def test_openpbr_round_trip(params):
+    s, _ = F.openpbr_to_smits(params)
+    back, _ = F.smits_to_openpbr(s)
+    assert F.conversion_errors(params, back)["sphere_rmse"] < 0.02
+
+
+def test_dropped_features():
+    aniso = Stack([Layer(SmitsParams(roughness=0.4, anisotropy=0.7))])
+    assert "anisotropy" in F.smits_to_preview(aniso)[1]
+    trans = Stack([Layer(SmitsParams(roughness=0.4, transmission=0.5))])
+    assert "transmission" in F.smits_to_preview(trans)[1]
+    assert "transmission" not in F.smits_to_openpbr(trans)[1]
+    plain = Stack([Layer(SmitsParams(roughness=0.7))])
+    assert "anisotropy" not in F.smits_to_preview(plain)[1]
+
+
+def test_coat_goes_to_clearcoat():
+    base = Layer(SmitsParams(color=(0.9, 0.6, 0.5), roughness=0.45, metallic=1.0))
+    coat = Layer(SmitsParams(color=(1, 1, 1), roughness=0.0, transmission=1.0), mode="coat")
+    # textbook UsdPreviewSurface: Storm's NDF epsilon makes an exact fit of a mirror-sharp coat
+    # a clearcoat of tiny weight (its lobe carries thousands of times unit energy)
+    p, _ = F.smits_to_preview(Stack([base, coat]), exact=False)
+    assert float(np.asarray(p.clearcoat).ravel()[0]) > 0.5
+    assert float(np.asarray(p.clearcoat_roughness).ravel()[0]) < 0.1
+    o, _ = F.smits_to_openpbr(Stack([base, coat]))
+    assert float(np.asarray(o.coat_weight).ravel()[0]) > 0.5
+
+
+def test_invalid_input_names_the_field():
+    with pytest.raises(SmitsError, match="src"):
+        F.smits_to_preview("copper")
+    with pytest.raises(SmitsError, match="params"):
+        F.preview_to_smits(OpenPBRParams())
+    with pytest.raises(SmitsError, match="roughness"):
+        F.preview_to_smits(PreviewSurfaceParams(roughness=2.0))
+
+
+_BATCH_MATERIALS = [
+    Stack([Layer(SmitsParams(color=(0.6, 0.1, 0.05), roughness=0.5))]),
+    Stack([Layer(SmitsParams(color=(0.95, 0.64, 0.54), roughness=0.35, metallic=1.0))]),
+    Stack([Layer(SmitsParams(color=(0.2, 0.5, 0.2), roughness=0.7, anisotropy=0.5))]),
+    Stack([Layer(SmitsParams(color=(0.05, 0.1, 0.4), roughness=0.45)),
+           Layer(SmitsParams(color=(1, 1, 1), roughness=0.15, transmission=1.0), presence=0.8, mode="coat")]),
+]
+
+
+def _close(a, b, rel, abs_):
+    return abs(a - b) <= max(rel * abs(a), abs_)
+
+
+def test_batch_errors_agree_with_accurate():
+    """conversion_errors_batch (coarse shared quadrature, N at once) against conversion_errors:
+    albedo and BSDF L1 within 15 % or 0.01, the 24×24 lit sphere within 35 % or 0.02."""
+    from converters.standard_surface import StandardSurfaceParams
+
+    n = len(_BATCH_MATERIALS)
+    layers = []
+    for k in range(2):
+        ps = []
+        for s in _BATCH_MATERIALS:
+            ls = s.layers[k] if k < len(s.layers) else Layer(SmitsParams(roughness=0.1, transmission=1.0),
+                                                               presence=0.0, mode="coat")
+            ps.append(ls)
+        layers.append(ps)
+    import dataclasses
+
+    fields = [fl.name for fl in dataclasses.fields(SmitsParams) if fl.init]
+    batched = []
+    for k, ps in enumerate(layers):
+        kw = {}
+        for f in fields:
+            vals = [getattr(p.params, f) for p in ps]
+            if f == "thin":
+                kw[f] = np.array([bool(np.asarray(v).ravel()[0]) for v in vals])
+            else:
+                kw[f] = np.stack([np.asarray(v, dtype=np.float64) for v in vals])
+        batched.append(Layer(SmitsParams(**kw), presence=np.array([float(np.asarray(p.presence)) for p in ps]),
+                             mode="coat" if k else "over"))
+    src = Stack(batched)
+    checked = 0
+    for fit_fn in (F.smits_to_preview, F.smits_to_openpbr):
+        tgt = fit_fn(src)
+        tgt = tgt[0] if isinstance(tgt, tuple) else tgt
+        eb = F.conversion_errors_batch(src, tgt)
+        assert all(v.shape == (n,) for v in eb.values())
+        for i in range(n):
+            ea = F.conversion_errors(src, tgt, source_point=i, target_point=i)
+            assert _close(ea["albedo_rmse"], eb["albedo_rmse"][i], 0.15, 0.01), (fit_fn.__name__, i, ea, eb)
+            assert _close(ea["bsdf_rel_l1"], eb["bsdf_rel_l1"][i], 0.15, 0.01), (fit_fn.__name__, i, ea, eb)
+            assert _close(ea["sphere_rmse"], eb["sphere_rmse"][i], 0.35, 0.02), (fit_fn.__name__, i, ea, eb)
+            checked += 1
+    assert checked == 2 * n
+    # target-model sources work too (Standard Surface against its Preview translation)
+    ss = StandardSurfaceParams(base_color=(0.8, 0.2, 0.1), specular_roughness=0.4)
+    p = F.smits_to_preview(F.standard_surface_to_smits(ss)[0])[0]
+    ea = F.conversion_errors(ss, p)
+    eb = F.conversion_errors_batch(ss, p)
+    assert _close(ea["bsdf_rel_l1"], eb["bsdf_rel_l1"][0], 0.15, 0.01)
+
+
+def test_batch_target_kernels_match_models():
+    """The batch kernels evaluate exactly the CPU models (OpenPBR / Standard Surface / Preview)."""
+    from converters.standard_surface import StandardSurfaceParams
+
+    rng = np.random.default_rng(5)
+    N = 5
+    G = F._batch_grid(False)
+    mats = [
+        OpenPBRParams(base_color=rng.random((N, 3)), specular_roughness=rng.random(N), base_metalness=rng.random(N),
+                      coat_weight=rng.random(N), coat_roughness=rng.random(N), specular_color=rng.random((N, 3)),
+                      base_diffuse_roughness=rng.random(N), specular_ior=1 + rng.random(N),
+                      transmission_weight=0.3 * rng.random(N), geometry_opacity=rng.random(N)),
+        StandardSurfaceParams(base_color=rng.random((N, 3)), specular_roughness=rng.random(N),
+                              metalness=rng.random(N), coat=rng.random(N), coat_roughness=rng.random(N),
+                              specular=rng.random(N), diffuse_roughness=rng.random(N),
+                              coat_affect_roughness=rng.random(N), opacity=rng.random((N, 3))),
+        PreviewSurfaceParams(diffuse_color=rng.random((N, 3)), roughness=rng.random(N), metallic=rng.random(N),
+                             clearcoat=rng.random(N), clearcoat_roughness=rng.random(N), opacity=rng.random(N)),
+    ]
+    for m in mats:
+        for exact in (True, False):
+            out = F._eval_targets_batch(m, G, N, exact)
+            ref = np.stack([F.model(m, i, exact=exact)(G.wo, G.wi) for i in range(N)])
+            assert np.allclose(out, ref, rtol=1e-9, atol=1e-12 * np.abs(ref).max())
