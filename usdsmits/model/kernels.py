@@ -490,17 +490,6 @@ def sample_point(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, j, w
 
 
 @numba.njit(parallel=True, **_jit)
-def sample_directions(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, wox, woy, woz, u0, u1, u2,
-                      wix, wiy, wiz, lobe):
-    n = wox.size
-    stride = 1 if F.shape[1] > 1 else 0
-    for i in numba.prange(n):
-        wix[i], wiy[i], wiz[i], lobe[i] = sample_direction(
-            F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, i * stride, wox[i], woy[i], woz[i],
-            u0[i], u1[i], u2[i])
-
-
-@numba.njit(parallel=True, **_jit)
 def _weights(w_r, w_g, w_b, pdf, lobe):
     for i in numba.prange(pdf.size):
         ok = pdf[i] > 0.0 and lobe[i] >= 0
@@ -514,8 +503,8 @@ def _weights(w_r, w_g, w_b, pdf, lobe):
 
 def sample_points(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, wox, woy, woz, u0, u1, u2,
                   wix, wiy, wiz, w_r, w_g, w_b, pdf, lobe):
-    """Sample N directions (scalar per point), then f and pdf of all of them through the vectorized
-    :func:`eval_pdf_chunked`; weight = f·|cos|/pdf."""
+    """Sample N directions (chunked, vectorized: :func:`sample_directions`), then f and pdf of all of them
+    through the vectorized :func:`eval_pdf_chunked`; weight = f·|cos|/pdf."""
     sample_directions(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, wox, woy, woz, u0, u1, u2,
                       wix, wiy, wiz, lobe)
     eval_pdf_chunked(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, wox, woy, woz, wix, wiy, wiz,
@@ -908,6 +897,518 @@ def eval_pdf_chunked(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, 
     stride = 1 if F.shape[1] > 1 else 0
     return _eval_pdf_chunked(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, wox, woy, woz, wix, wiy, wiz,
                              out_r, out_g, out_b, out_pdf, bool(want_pdf), stride)
+
+
+# --- chunked, vectorized sampling ------------------------------------------------
+#
+# The same idea as the chunked eval: a chunk of points is walked in short
+# passes, each straight-line arithmetic over 1-D arrays. (1) one pass per
+# active slot computes its selection weight at μo (zero for points that see the
+# other face); (2) one pass per slot position picks the slot from u0 (same
+# cumulative rule, same order as :func:`sample_direction`); (3) one pass per
+# active slot copies the chosen slot's parameters into per-point arrays (see
+# :func:`_param_pass`); (4) one pass samples every point with all lobe kinds
+# folded into one branch-free formula: a direction (r·cos φ, r·sin φ, z) in a
+# frame (A, C×A, C), then a reflection about it (highlights) and the fold. The
+# result is the distribution of :func:`sample_direction` (directions agree to
+# ~1e-13 in double, to the last float32 bit in float32; same slot choices).
+#
+# What it costs and why: the transcendental functions are the inlined
+# polynomials below (pip's numba has no vector math); double sqrt and division
+# are slow even vectorized (~0.6-0.8 ns an element), so :func:`rsqrt` and
+# :func:`recip` take a float32 estimate and one Newton step in double; the
+# parts only anisotropic or transmitted lobes need are compiled out of the
+# sampling pass when no point of the chunk chose such a lobe (isotropic and
+# transmitted lobes use a per-slot e^(−p) instead of an exp per point); a kind
+# test inside a loop, or ``out[k] += max(..) if c else 0``, kept loops scalar;
+# one scratch allocation per chunk (twenty were ~2 µs a chunk).
+
+SAMPLE_CHUNK = 1024
+
+
+@numba.njit(**_inline)
+def rsqrt(x):
+    """1/√x for x in the float32 range: a float32 estimate and one Newton step in double (rel. error < 2e-13)."""
+    y = np.float64(np.float32(1.0) / math.sqrt(np.float32(x)))
+    return y * (1.5 - 0.5 * x * y * y)
+
+
+@numba.njit(**_inline)
+def recip(x):
+    """1/x for |x| in the float32 range, as :func:`rsqrt` (rel. error < 1e-13); double division is slow."""
+    y = np.float64(np.float32(1.0) / np.float32(x))
+    return y * (2.0 - x * y)
+
+
+@numba.njit(**_inline)
+def sqrt_fast(x):
+    """√x for 0 ≤ x ≤ 1e30 through :func:`rsqrt` (absolute error below 1e-15 for x < 1e-30)."""
+    return x * rsqrt(max(x, 1e-30))
+
+
+@numba.njit(**_inline)
+def sincos_turns(u):
+    """(cos 2πu, sin 2πu); absolute error below 1e-12 for any u (exact reduction to ±1/8 turn)."""
+    q = math.floor(4.0 * u + 0.5)
+    x = (u - 0.25 * q) * TWO_PI  # |x| ≤ π/4
+    x2 = x * x
+    s = x * (1.0 + x2 * (-1.0 / 6.0 + x2 * (1.0 / 120.0 + x2 * (-1.0 / 5040.0 + x2 * (
+        1.0 / 362880.0 + x2 * (-1.0 / 39916800.0 + x2 * (1.0 / 6227020800.0)))))))
+    c = 1.0 + x2 * (-0.5 + x2 * (1.0 / 24.0 + x2 * (-1.0 / 720.0 + x2 * (1.0 / 40320.0 + x2 * (
+        -1.0 / 3628800.0 + x2 * (1.0 / 479001600.0 + x2 * (-1.0 / 87178291200.0)))))))
+    qi = int(q) & 3
+    odd = (qi & 1) == 1
+    cc = s if odd else c
+    ss = c if odd else s
+    cc = -cc if (qi == 1) | (qi == 2) else cc
+    ss = -ss if (qi & 2) == 2 else ss
+    return cc, ss
+
+
+@numba.njit(**_inline)
+def log_unit(x):
+    """log x for 0 < x < 2 (x clamped to ≥ 2⁻¹²⁷); relative error below 1e-13, accurate near x = 1."""
+    y = max(x, 5.877471754111438e-39)
+    e = 0.0
+    t = y * 1.8446744073709552e+19 < 2.0
+    y = y * 1.8446744073709552e+19 if t else y
+    e = e + 64.0 if t else e
+    t = y * 4294967296.0 < 2.0
+    y = y * 4294967296.0 if t else y
+    e = e + 32.0 if t else e
+    t = y * 65536.0 < 2.0
+    y = y * 65536.0 if t else y
+    e = e + 16.0 if t else e
+    t = y * 256.0 < 2.0
+    y = y * 256.0 if t else y
+    e = e + 8.0 if t else e
+    t = y * 16.0 < 2.0
+    y = y * 16.0 if t else y
+    e = e + 4.0 if t else e
+    t = y * 4.0 < 2.0
+    y = y * 4.0 if t else y
+    e = e + 2.0 if t else e
+    t = y * 2.0 < 2.0
+    y = y * 2.0 if t else y
+    e = e + 1.0 if t else e
+    t = y > 1.4142135623730951  # y in (1/√2, √2]
+    y = y * 0.5 if t else y
+    e = e - 1.0 if t else e
+    f = y - 1.0
+    s = f * recip(2.0 + f)  # |s| ≤ 0.1716
+    s2 = s * s
+    lm = 2.0 * s * (1.0 + s2 * (1.0 / 3.0 + s2 * (1.0 / 5.0 + s2 * (1.0 / 7.0 + s2 * (1.0 / 9.0 + s2 * (
+        1.0 / 11.0 + s2 * (1.0 / 13.0 + s2 * (1.0 / 15.0))))))))
+    return lm - e * LN2
+
+
+@numba.njit(**_jit)
+def _face_pass(fnx, fny, fnz, wox, woy, woz, front):
+    """1 where wo sees the front face; returns how many do."""
+    n_front = 0
+    for k in range(front.size):
+        fo = _at(fnx, k) * wox[k] + _at(fny, k) * woy[k] + _at(fnz, k) * woz[k]
+        front[k] = 1.0 if fo >= 0.0 else 0.0
+        n_front += 1 if fo >= 0.0 else 0
+    return n_front
+
+
+@numba.njit(**_jit)
+def _weight_pass(kind, face, c0, c1, c2, c3, c4, c5, sgn, nx, ny, nz, coord, fresnel_tab, front, wox, woy, woz, out):
+    """Selection weight of one slot at μo (as :func:`_lobe_weight`), for the points seeing its face.
+
+    One loop per kind: a kind test inside the loop stops it from vectorizing."""
+    m = front.size
+    fsel = 1.0 if face == 0 else 0.0
+    if kind == L.KIND_TRANSMITTED_HIGHLIGHT:
+        for k in range(m):  # table lookups: scalar
+            mo = sgn * (_at(nx, k) * wox[k] + _at(ny, k) * woy[k] + _at(nz, k) * woz[k])
+            f = table_lookup(fresnel_tab, _at(coord, k), mo)
+            pr = _at(c0, k)
+            pg = _at(c1, k)
+            pb = _at(c2, k)
+            sel = max(((pr + (_at(c3, k) - pr) * f) + (pg + (_at(c4, k) - pg) * f) + (pb + (_at(c5, k) - pb) * f))
+                      * (1.0 / 3.0), 0.0)
+            ok = (mo > 0.0) & (front[k] == fsel)
+            out[k] = out[k] + (sel if ok else 0.0)
+    elif kind == L.KIND_DIFFUSE:
+        for k in range(m):
+            mo = sgn * (_at(nx, k) * wox[k] + _at(ny, k) * woy[k] + _at(nz, k) * woz[k])
+            g = (1.0 - pow5(1.0 - mo)) * DIFFUSE_AVERAGE
+            sel = ((_at(c0, k) * g + _at(c3, k)) + (_at(c1, k) * g + _at(c4, k)) + (_at(c2, k) * g + _at(c5, k))) * (
+                1.0 / 3.0)
+            sel = max(sel, 0.0)
+            ok = (mo > 0.0) & (front[k] == fsel)
+            out[k] = out[k] + (sel if ok else 0.0)
+    elif kind == L.KIND_HIGHLIGHT:
+        for k in range(m):
+            mo = sgn * (_at(nx, k) * wox[k] + _at(ny, k) * woy[k] + _at(nz, k) * woz[k])
+            f = pow5(1.0 - mo)
+            pr = _at(c0, k)
+            pg = _at(c1, k)
+            pb = _at(c2, k)
+            sel = ((pr + (_at(c3, k) - pr) * f) + (pg + (_at(c4, k) - pg) * f) + (pb + (_at(c5, k) - pb) * f)) * (
+                1.0 / 3.0)
+            sel = max(sel, 0.0)
+            ok = (mo > 0.0) & (front[k] == fsel)
+            out[k] = out[k] + (sel if ok else 0.0)
+    else:
+        for k in range(m):
+            mo = sgn * (_at(nx, k) * wox[k] + _at(ny, k) * woy[k] + _at(nz, k) * woz[k])
+            sel = (_at(c0, k) + _at(c1, k) + _at(c2, k)) * (1.0 / 3.0)
+            sel = max(sel, 0.0)
+            ok = (mo > 0.0) & (front[k] == fsel)
+            out[k] = out[k] + (sel if ok else 0.0)
+
+
+# internal lobe code of the sampling pass: anisotropic highlights apart (their q depends on the azimuth)
+_CODE_ANISO = 4
+
+
+@numba.njit(**_inline)
+def _take(take, kd, ax, ay, az, bx, by, bz, spb, spt, iq, ex, ie, k,
+          o_kind, o_nx, o_ny, o_nz, o_tx, o_ty, o_tz, o_spb, o_spt, o_iq, o_ex, o_ie):
+    o_kind[k] = kd if take else o_kind[k]
+    o_nx[k] = ax if take else o_nx[k]
+    o_ny[k] = ay if take else o_ny[k]
+    o_nz[k] = az if take else o_nz[k]
+    o_tx[k] = bx if take else o_tx[k]
+    o_ty[k] = by if take else o_ty[k]
+    o_tz[k] = bz if take else o_tz[k]
+    o_spb[k] = spb if take else o_spb[k]
+    o_spt[k] = spt if take else o_spt[k]
+    o_iq[k] = iq if take else o_iq[k]
+    o_ex[k] = ex if take else o_ex[k]
+    o_ie[k] = ie if take else o_ie[k]
+
+
+@numba.njit(**_jit)
+def _param_pass(s, kind, sgn, nx, ny, nz, tx, ty, tz, p_t, p_b, eta, slot,
+                o_kind, o_nx, o_ny, o_nz, o_tx, o_ty, o_tz, o_spb, o_spt, o_iq, o_ex, o_ie):
+    """Copy slot s's sampling parameters into the per-point arrays where it was chosen; returns how many
+    anisotropic highlight samples it took.
+
+    Per point: code, signed normal n, a vector A ⊥ n (the tangent, or the first vector of basis(n) for
+    cosine lobes), √p_b, √p_t, iq = 1/(p_t·p_b) (isotropic and transmitted lobes: √p = 1 and iq = 1/p,
+    so q = p), e^(−p) (not for anisotropic highlights) and 1/η."""
+    n_aniso = 0
+    if kind == L.KIND_HIGHLIGHT:
+        for k in range(slot.size):
+            take = slot[k] == s
+            pt = _at(p_t, k)
+            pb = _at(p_b, k)
+            iso = pt == pb
+            n_aniso += 1 if take & (not iso) else 0
+            _take(take, L.KIND_HIGHLIGHT if iso else _CODE_ANISO, sgn * _at(nx, k), sgn * _at(ny, k),
+                  sgn * _at(nz, k), _at(tx, k), _at(ty, k), _at(tz, k), 1.0 if iso else math.sqrt(pb),
+                  1.0 if iso else math.sqrt(pt), 1.0 / pt if iso else 1.0 / (pt * pb), exp_neg(-pt), 1.0, k,
+                  o_kind, o_nx, o_ny, o_nz, o_tx, o_ty, o_tz, o_spb, o_spt, o_iq, o_ex, o_ie)
+    elif kind == L.KIND_TRANSMITTED_HIGHLIGHT:
+        for k in range(slot.size):
+            pt = _at(p_t, k)
+            _take(slot[k] == s, kind, sgn * _at(nx, k), sgn * _at(ny, k), sgn * _at(nz, k), 1.0, 0.0, 0.0, 1.0,
+                  1.0, 1.0 / pt, exp_neg(-pt), 1.0 / _at(eta, k), k,
+                  o_kind, o_nx, o_ny, o_nz, o_tx, o_ty, o_tz, o_spb, o_spt, o_iq, o_ex, o_ie)
+    else:
+        flip = -sgn if kind == L.KIND_TRANSMITTED_DIFFUSE else sgn
+        for k in range(slot.size):
+            ax = flip * _at(nx, k)
+            ay = flip * _at(ny, k)
+            az = flip * _at(nz, k)
+            sign = 1.0 if az >= 0.0 else -1.0
+            a = -1.0 / (sign + az)
+            _take(slot[k] == s, L.KIND_DIFFUSE, ax, ay, az, 1.0 + sign * ax * ax * a, sign * ax * ay * a,
+                  -sign * ax, 1.0, 1.0, 1.0, 1.0, 1.0, k,
+                  o_kind, o_nx, o_ny, o_nz, o_tx, o_ty, o_tz, o_spb, o_spt, o_iq, o_ex, o_ie)
+    return n_aniso
+
+
+@numba.njit(**_inline)
+def _sample_vec(has_transmit, has_aniso, kind, nx, ny, nz, tx, ty, tz, spb, spt, iq, exq, ie, wox, woy, woz,
+                u1, u2, wix, wiy, wiz):
+    """Every lobe kind in one branch-free formula (see the section comment)."""
+    for k in range(kind.size):
+        kd = kind[k]
+        hl = (kd == L.KIND_HIGHLIGHT) | (kd == _CODE_ANISO)
+        tr = kd == L.KIND_TRANSMITTED_HIGHLIGHT
+        ox = wox[k]
+        oy = woy[k]
+        oz = woz[k]
+        v1 = u1[k]
+        v2 = u2[k]
+        cnx = nx[k]
+        cny = ny[k]
+        cnz = nz[k]
+        cos_a, sin_a = sincos_turns(v1 if hl else v2)
+        inv_q = iq[k]
+        ex = exq[k]
+        cphi = cos_a
+        sphi = sin_a
+        if has_aniso:
+            # anisotropic: φ from tan φ = √(p_t/p_b)·tan ψ, q = p_t cos²φ + p_b sin²φ = p_t p_b / d2
+            cx = spb[k] * cos_a
+            cy = spt[k] * sin_a
+            d2 = cx * cx + cy * cy
+            rinv = rsqrt(d2)
+            cphi = cx * rinv
+            sphi = cy * rinv
+            aniso = kd == _CODE_ANISO
+            inv_q = inv_q * d2 if aniso else inv_q
+            ex = exp_neg(-recip(inv_q)) if aniso else ex
+        lg = log_unit(1.0 - v2 * (1.0 - ex) if hl else v1 + (1.0 - v1) * ex)
+        # highlight: sin²θh on a truncated exponential; cosine: r² = u1
+        ra = min(max(-lg * inv_q, 0.0), 1.0) if hl else v1
+        r = sqrt_fast(ra)
+        z = sqrt_fast(max(0.0, 1.0 - ra))
+        # frame (A, C × A, C): highlight (t, n); cosine (basis(n), n); transmitted (basis(d), d)
+        cax = tx[k]
+        cay = ty[k]
+        caz = tz[k]
+        ccx = cnx
+        ccy = cny
+        ccz = cnz
+        tir = False
+        if has_transmit:
+            cz = min(max(1.0 + lg * 2.0 * inv_q, -1.0), 1.0)  # cosine to the lobe axis (κ = p/2)
+            r = sqrt_fast(max(0.0, 1.0 - cz * cz)) if tr else r
+            z = cz if tr else z
+            mo = max(cnx * ox + cny * oy + cnz * oz, 0.0)
+            inv_eta = ie[k]
+            sin2t = (1.0 - mo * mo) * inv_eta * inv_eta
+            plain = inv_eta == 1.0
+            tir = (sin2t >= 1.0) & (not plain)
+            kk = mo * inv_eta - sqrt_fast(max(1.0 - sin2t, 0.0))
+            dx = -ox if plain else (2.0 * mo * cnx - ox if tir else -ox * inv_eta + kk * cnx)
+            dy = -oy if plain else (2.0 * mo * cny - oy if tir else -oy * inv_eta + kk * cny)
+            dz = -oz if plain else (2.0 * mo * cnz - oz if tir else -oz * inv_eta + kk * cnz)
+            sign = 1.0 if dz >= 0.0 else -1.0
+            a = -recip(sign + dz)
+            cax = 1.0 + sign * dx * dx * a if tr else cax
+            cay = sign * dx * dy * a if tr else cay
+            caz = -sign * dx if tr else caz
+            ccx = dx if tr else ccx
+            ccy = dy if tr else ccy
+            ccz = dz if tr else ccz
+        cbx = ccy * caz - ccz * cay
+        cby = ccz * cax - ccx * caz
+        cbz = ccx * cay - ccy * cax
+        lx = r * cphi
+        ly = r * sphi
+        vx = lx * cax + ly * cbx + z * ccx
+        vy = lx * cay + ly * cby + z * ccy
+        vz = lx * caz + ly * cbz + z * ccz
+        hwo = vx * ox + vy * oy + vz * oz
+        wx = 2.0 * hwo * vx - ox if hl else vx
+        wy = 2.0 * hwo * vy - oy if hl else vy
+        wz = 2.0 * hwo * vz - oz if hl else vz
+        mi = wx * cnx + wy * cny + wz * cnz
+        fold = (mi < 0.0) if hl else (tr & ((mi > 0.0) != tir))
+        wx = wx - 2.0 * mi * cnx if fold else wx
+        wy = wy - 2.0 * mi * cny if fold else wy
+        wz = wz - 2.0 * mi * cnz if fold else wz
+        inv = rsqrt(wx * wx + wy * wy + wz * wz)
+        wix[k] = wx * inv
+        wiy[k] = wy * inv
+        wiz[k] = wz * inv
+
+
+@numba.njit(**_jit)
+def _sample_pass(has_transmit, has_aniso, kind, nx, ny, nz, tx, ty, tz, spb, spt, iq, ex, ie, wox, woy, woz,
+                 u1, u2, wix, wiy, wiz):
+    """:func:`_sample_vec` compiled without the parts the chunk does not need."""
+    if has_transmit:
+        if has_aniso:
+            _sample_vec(True, True, kind, nx, ny, nz, tx, ty, tz, spb, spt, iq, ex, ie, wox, woy, woz, u1, u2,
+                        wix, wiy, wiz)
+        else:
+            _sample_vec(True, False, kind, nx, ny, nz, tx, ty, tz, spb, spt, iq, ex, ie, wox, woy, woz, u1, u2,
+                        wix, wiy, wiz)
+    elif has_aniso:
+        _sample_vec(False, True, kind, nx, ny, nz, tx, ty, tz, spb, spt, iq, ex, ie, wox, woy, woz, u1, u2,
+                    wix, wiy, wiz)
+    else:
+        _sample_vec(False, False, kind, nx, ny, nz, tx, ty, tz, spb, spt, iq, ex, ie, wox, woy, woz, u1, u2,
+                    wix, wiy, wiz)
+
+
+@numba.njit(**_jit)
+def _choose_pass(w, positions, n_pos, front, u0, slot, total, acc, done):
+    """Slot id (10·face + position) chosen from u0 as in :func:`sample_direction`; −1 when all weights are 0."""
+    m = slot.size
+    for k in range(m):
+        total[k] = 0.0
+        acc[k] = 0.0
+        done[k] = 0.0
+    for j in range(n_pos):
+        row = w[positions[j]]
+        for k in range(m):
+            total[k] += row[k]
+    for k in range(m):
+        slot[k] = -1
+        total[k] *= u0[k]  # the target
+    for j in range(n_pos):
+        pos = positions[j]
+        row = w[pos]
+        for k in range(m):
+            sel = row[k]
+            live = sel > 0.0
+            slot[k] = pos if live & (done[k] == 0.0) else slot[k]
+            done[k] = 1.0 if live & (total[k] < acc[k] + sel) else done[k]
+            acc[k] += sel
+    for k in range(m):
+        ok = slot[k] >= 0
+        slot[k] = slot[k] + (0 if front[k] > 0.0 else L.SLOTS_PER_FACE) if ok else -1
+
+
+@numba.njit(**_jit)
+def _sample_chunk(F, slot_row, slot_frame, fresnel_tab, stride, lo, hi, wox, woy, woz, u0, u1, u2,
+                  wix, wiy, wiz, lobe):
+    m = hi - lo
+    # one scratch allocation per chunk, in double (the math is double: the constants are)
+    scratch = np.empty((L.SLOTS_PER_FACE + 16, m), dtype=np.float64)
+    w = scratch[:L.SLOTS_PER_FACE]
+    front = scratch[L.SLOTS_PER_FACE]
+    if stride == 0:
+        n_front = _face_pass(F[0, 0], F[1, 0], F[2, 0], wox, woy, woz, front)
+    else:
+        n_front = _face_pass(F[0, lo:hi], F[1, lo:hi], F[2, lo:hi], wox, woy, woz, front)
+    # (1) selection weights per slot position
+    positions = np.empty(L.SLOTS_PER_FACE, dtype=np.int64)
+    n_pos = 0
+    for pos in range(L.SLOTS_PER_FACE):
+        used = False
+        for face in range(2):
+            if (face == 0 and n_front == 0) or (face == 1 and n_front == m):
+                continue
+            s = face * L.SLOTS_PER_FACE + pos
+            row = slot_row[s]
+            if row < 0:
+                continue
+            if not used:
+                wp = w[pos]
+                for k in range(m):
+                    wp[k] = 0.0
+            used = True
+            fr = slot_frame[s]
+            sgn = 1.0 if face == 0 else -1.0
+            kind = _SLOT_KIND[pos]
+            if stride == 0:
+                _weight_pass(kind, face, F[row, 0], F[row + 1, 0], F[row + 2, 0], F[row + 3, 0], F[row + 4, 0],
+                             F[row + 5, 0], sgn, F[fr, 0], F[fr + 1, 0], F[fr + 2, 0], F[row + L.F_TABLE, 0],
+                             fresnel_tab, front, wox, woy, woz, w[pos])
+            else:
+                _weight_pass(kind, face, F[row, lo:hi], F[row + 1, lo:hi], F[row + 2, lo:hi], F[row + 3, lo:hi],
+                             F[row + 4, lo:hi], F[row + 5, lo:hi], sgn, F[fr, lo:hi], F[fr + 1, lo:hi],
+                             F[fr + 2, lo:hi], F[row + L.F_TABLE, lo:hi], fresnel_tab, front, wox, woy, woz, w[pos])
+        if used:
+            positions[n_pos] = pos
+            n_pos += 1
+    # (2) the slot of each point
+    t = L.SLOTS_PER_FACE
+    _choose_pass(w, positions, n_pos, front, u0, lobe, scratch[t + 1], scratch[t + 2], scratch[t + 3])
+    # (3) the chosen slot's parameters per point (defaults: a harmless cosine lobe)
+    kind_k = scratch[t + 4]
+    nx = scratch[t + 5]
+    ny = scratch[t + 6]
+    nz = scratch[t + 7]
+    tx = scratch[t + 8]
+    ty = scratch[t + 9]
+    tz = scratch[t + 10]
+    spb = scratch[t + 11]
+    spt = scratch[t + 12]
+    iq = scratch[t + 13]
+    ex = scratch[t + 14]
+    ie = scratch[t + 15]
+    for k in range(m):
+        kind_k[k] = L.KIND_DIFFUSE
+        nx[k] = 0.0
+        ny[k] = 0.0
+        nz[k] = 1.0
+        tx[k] = 1.0
+        ty[k] = 0.0
+        tz[k] = 0.0
+        spb[k] = 1.0
+        spt[k] = 1.0
+        iq[k] = 1.0
+        ex[k] = 1.0
+        ie[k] = 1.0
+    has_transmit = False
+    n_aniso = 0
+    for face in range(2):
+        if (face == 0 and n_front == 0) or (face == 1 and n_front == m):
+            continue
+        sgn = 1.0 if face == 0 else -1.0
+        for j in range(n_pos):
+            pos = positions[j]
+            s = face * L.SLOTS_PER_FACE + pos
+            row = slot_row[s]
+            if row < 0:
+                continue
+            kind = _SLOT_KIND[pos]
+            fr = slot_frame[s]
+            if kind == L.KIND_TRANSMITTED_HIGHLIGHT:
+                for k in range(m):
+                    if lobe[k] == s:
+                        has_transmit = True
+                        break
+            if stride == 0:
+                a0 = F[fr, 0]
+                a1 = F[fr + 1, 0]
+                a2 = F[fr + 2, 0]
+                if kind == L.KIND_HIGHLIGHT:
+                    n_aniso += _param_pass(s, kind, sgn, a0, a1, a2, F[fr + 3, 0], F[fr + 4, 0], F[fr + 5, 0],
+                                F[row + L.F_P_T, 0], F[row + L.F_P_B, 0], 1.0, lobe,
+                                kind_k, nx, ny, nz, tx, ty, tz, spb, spt, iq, ex, ie)
+                elif kind == L.KIND_TRANSMITTED_HIGHLIGHT:
+                    n_aniso += _param_pass(s, kind, sgn, a0, a1, a2, 1.0, 0.0, 0.0,
+                                F[row + L.F_P_T, 0], F[row + L.F_P_T, 0], F[row + L.F_ETA, 0], lobe,
+                                kind_k, nx, ny, nz, tx, ty, tz, spb, spt, iq, ex, ie)
+                else:
+                    n_aniso += _param_pass(s, kind, sgn, a0, a1, a2, 1.0, 0.0, 0.0, 1.0, 1.0, 1.0, lobe,
+                                kind_k, nx, ny, nz, tx, ty, tz, spb, spt, iq, ex, ie)
+            else:
+                v0 = F[fr, lo:hi]
+                v1 = F[fr + 1, lo:hi]
+                v2 = F[fr + 2, lo:hi]
+                if kind == L.KIND_HIGHLIGHT:
+                    n_aniso += _param_pass(s, kind, sgn, v0, v1, v2, F[fr + 3, lo:hi], F[fr + 4, lo:hi],
+                                           F[fr + 5, lo:hi], F[row + L.F_P_T, lo:hi], F[row + L.F_P_B, lo:hi],
+                                           1.0, lobe, kind_k, nx, ny, nz, tx, ty, tz, spb, spt, iq, ex, ie)
+                elif kind == L.KIND_TRANSMITTED_HIGHLIGHT:
+                    n_aniso += _param_pass(s, kind, sgn, v0, v1, v2, 1.0, 0.0, 0.0,
+                                F[row + L.F_P_T, lo:hi], F[row + L.F_P_T, lo:hi], F[row + L.F_ETA, lo:hi], lobe,
+                                kind_k, nx, ny, nz, tx, ty, tz, spb, spt, iq, ex, ie)
+                else:
+                    n_aniso += _param_pass(s, kind, sgn, v0, v1, v2, 1.0, 0.0, 0.0, 1.0, 1.0, 1.0, lobe,
+                                kind_k, nx, ny, nz, tx, ty, tz, spb, spt, iq, ex, ie)
+    # (4) the directions
+    _sample_pass(has_transmit, n_aniso > 0, kind_k, nx, ny, nz, tx, ty, tz, spb, spt, iq, ex, ie, wox, woy, woz, u1, u2,
+                 wix, wiy, wiz)
+    for k in range(m):
+        none = lobe[k] < 0
+        wix[k] = 0.0 if none else wix[k]
+        wiy[k] = 0.0 if none else wiy[k]
+        wiz[k] = 1.0 if none else wiz[k]
+
+
+@numba.njit(parallel=True, **_jit)
+def _sample_chunked(F, slot_row, slot_frame, fresnel_tab, wox, woy, woz, u0, u1, u2, wix, wiy, wiz, lobe, stride,
+                    chunk):
+    n = wox.size
+    n_chunks = (n + chunk - 1) // chunk
+    for ci in numba.prange(n_chunks):
+        lo = ci * chunk
+        hi = min(n, lo + chunk)
+        _sample_chunk(F, slot_row, slot_frame, fresnel_tab, stride, lo, hi, wox[lo:hi], woy[lo:hi], woz[lo:hi],
+                      u0[lo:hi], u1[lo:hi], u2[lo:hi], wix[lo:hi], wiy[lo:hi], wiz[lo:hi], lobe[lo:hi])
+
+
+def sample_directions(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, wox, woy, woz, u0, u1, u2,
+                      wix, wiy, wiz, lobe):
+    """Sample N directions (chunked, vectorized; same distribution as :func:`sample_direction`)."""
+    stride = 1 if F.shape[1] > 1 else 0
+    _sample_chunked(F, slot_row, slot_frame, fresnel_tab, wox, woy, woz, u0, u1, u2, wix, wiy, wiz, lobe, stride,
+                    SAMPLE_CHUNK)
 
 
 # --- layout conversions for the public API (parallel: single-threaded numpy copies halved the
