@@ -345,3 +345,26 @@ def test_degenerate_triangles_and_missing_dome_texture_warn_and_render(tmp_path,
     err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
     assert any("degenerate" in ln for ln in err) and any("nowhere.exr" in ln for ln in err)
     assert all(ln.startswith("usdsmits render: warning: ") for ln in err)
+
+
+def test_each_surface_gets_its_own_material(tmp_path):
+    """Hits are grouped by material: the plane and the ball shade with their own lobe sets."""
+    from pxr import UsdShade
+    stage = _sphere_on_plane(tmp_path)
+    red = UsdShade.Material.Define(stage, "/Looks/Red")
+    blue = UsdShade.Material.Define(stage, "/Looks/Blue")
+    UsdShade.MaterialBindingAPI.Apply(stage.GetPrimAtPath("/World/Ball")).Bind(blue)
+    for prim in stage.Traverse():
+        if prim.GetTypeName() == "Mesh":
+            UsdShade.MaterialBindingAPI.Apply(prim).Bind(red)
+    scene = load_usd_scene(stage)
+    by_path = {"/Looks/Red": _shader(color=(0.8, 0.05, 0.05), roughness=1.0),
+               "/Looks/Blue": _shader(color=(0.05, 0.05, 0.8), roughness=1.0)}
+    shaders = [by_path[m] for m in scene.materials] + [_shader(color=(0.5, 0.5, 0.5))]
+    cam = _look_down(4, 3.0)
+    res = Integrator(scene, load_lights(stage), shaders, cam,
+                     RenderSettings(width=16, height=16, spp=4, max_depth=2)).render()
+    albedo = res.aovs["albedo"]
+    corner, center = albedo[0, 0], albedo[8, 8]
+    assert corner[0] > 3 * corner[2], corner     # the plane is red
+    assert center[2] > 3 * center[0], center     # the ball is blue

@@ -891,12 +891,46 @@ def _eval_pdf_chunked(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab,
                 out_pdf[lo + k] = pdf_acc[k] / t if t > 0.0 else 0.0
 
 
+def _padded_tail(F, stride, n, full, size, inputs, outputs):
+    """The last partial chunk as full-size copies (its last point repeated): (F, inputs, outputs)."""
+    m = n - full
+
+    def pad(a):
+        out = np.empty(size, dtype=a.dtype)
+        out[:m] = a[full:]
+        out[m:] = a[n - 1]
+        return out
+
+    Ft = F
+    if stride:
+        Ft = np.empty((F.shape[0], size), dtype=F.dtype)
+        Ft[:, :m] = F[:, full:n]
+        Ft[:, m:] = F[:, n - 1:n]
+    return Ft, [pad(a) for a in inputs], [np.empty(size, dtype=a.dtype) for a in outputs]
+
+
 def eval_pdf_chunked(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, wox, woy, woz, wix, wiy, wiz,
                      out_r, out_g, out_b, out_pdf, want_pdf):
-    """Vectorized eval (and pdf) over N directions; same results as :func:`eval_pdf_points`."""
+    """Vectorized eval (and pdf) over N directions; same results as :func:`eval_pdf_points`.
+
+    A last partial chunk is padded to a full one, so every point goes through the vectorized
+    loop bodies and its result does not depend on where the batch ends (see
+    :func:`sample_directions`)."""
     stride = 1 if F.shape[1] > 1 else 0
-    return _eval_pdf_chunked(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, wox, woy, woz, wix, wiy, wiz,
-                             out_r, out_g, out_b, out_pdf, bool(want_pdf), stride)
+    n = wox.size
+    full = (n // CHUNK) * CHUNK
+    if full:
+        _eval_pdf_chunked(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, wox[:full], woy[:full],
+                          woz[:full], wix[:full], wiy[:full], wiz[:full], out_r[:full], out_g[:full], out_b[:full],
+                          out_pdf[:full], bool(want_pdf), stride)
+    if full == n:
+        return
+    outs = (out_r, out_g, out_b, out_pdf)
+    Ft, ins, tmp = _padded_tail(F, stride, n, full, CHUNK, (wox, woy, woz, wix, wiy, wiz), outs)
+    _eval_pdf_chunked(Ft, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, *ins, *tmp, bool(want_pdf),
+                      stride)
+    for a, b in zip(outs, tmp):
+        a[full:] = b[:n - full]
 
 
 # --- chunked, vectorized sampling ------------------------------------------------
@@ -1405,10 +1439,24 @@ def _sample_chunked(F, slot_row, slot_frame, fresnel_tab, wox, woy, woz, u0, u1,
 
 def sample_directions(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, wox, woy, woz, u0, u1, u2,
                       wix, wiy, wiz, lobe):
-    """Sample N directions (chunked, vectorized; same distribution as :func:`sample_direction`)."""
+    """Sample N directions (chunked, vectorized; same distribution as :func:`sample_direction`).
+
+    Every point goes through the vectorized loop bodies: a last partial chunk is padded to a full
+    one (its last point repeated), because LLVM's scalar remainder loop may contract
+    multiply-adds differently, and a point's result must not depend on where the batch ends
+    (the tracer's images are the same whatever the batch partition and thread count)."""
     stride = 1 if F.shape[1] > 1 else 0
-    _sample_chunked(F, slot_row, slot_frame, fresnel_tab, wox, woy, woz, u0, u1, u2, wix, wiy, wiz, lobe, stride,
-                    SAMPLE_CHUNK)
+    n = wox.size
+    full = (n // SAMPLE_CHUNK) * SAMPLE_CHUNK
+    if full:
+        _sample_chunked(F, slot_row, slot_frame, fresnel_tab, wox[:full], woy[:full], woz[:full], u0[:full],
+                        u1[:full], u2[:full], wix[:full], wiy[:full], wiz[:full], lobe[:full], stride, SAMPLE_CHUNK)
+    if full == n:
+        return
+    Ft, ins, outs = _padded_tail(F, stride, n, full, SAMPLE_CHUNK, (wox, woy, woz, u0, u1, u2), (wix, wiy, wiz, lobe))
+    _sample_chunked(Ft, slot_row, slot_frame, fresnel_tab, *ins, *outs, stride, SAMPLE_CHUNK)
+    for a, b in zip((wix, wiy, wiz, lobe), outs):
+        a[full:] = b[:n - full]
 
 
 # --- layout conversions for the public API (parallel: single-threaded numpy copies halved the

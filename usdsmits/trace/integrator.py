@@ -278,7 +278,7 @@ class MaterialShader:
             _fill_frames(self.F0, self.frame_rows, F, n, t, b, ng)
             em = None if self.emission is None else np.broadcast_to(self.emission, (m, 3))
             pr = None if self.presence is None else np.full(m, self.presence)
-            return _Shade((F, self.slot_row, self.slot_frame) + self.tables, em, pr)
+            return _Shade(_per_point((F, self.slot_row, self.slot_frame) + self.tables), em, pr)
         from usdsmits.patterns import ShadingPoints
 
         pts = ShadingPoints(st=g["st"][idx], position=g["position"][idx], normal=n, tangent=t, bitangent=b)
@@ -289,7 +289,18 @@ class MaterialShader:
         em = em if np.any(em > 0) else None
         pr = np.broadcast_to(_presence(np.asarray(stack.opacity).reshape(-1), float(stack.opacity_threshold)), (m,))
         pr = None if np.all(pr >= 1.0) else np.ascontiguousarray(pr)
-        return _Shade(lobes.kernel_args(), em, pr)
+        return _Shade(_per_point(lobes.kernel_args()), em, pr)
+
+
+def _per_point(args):
+    """Kernel arguments whose field array always has a column per hit: a single hit's (rows, 1)
+    array is widened to two columns so the kernels take their per-point path (a one-column array
+    means a shared lobe set, whose loop-invariant arithmetic LLVM rounds differently), and an
+    image does not depend on how many hits a batch happens to hold."""
+    F = args[0]
+    if F.shape[1] != 1:
+        return args
+    return (np.ascontiguousarray(np.repeat(F, 2, axis=1)),) + tuple(args[1:])
 
 
 def material_shaders(scene, stage=None, material_file=None, warn=True):
@@ -452,7 +463,8 @@ class Integrator:
         order = np.argsort(mats, kind="stable")
         sm = mats[order]
         cuts = np.flatnonzero(np.diff(sm)) + 1
-        return [(int(sm[s[0]]), s) for s in np.split(order, cuts) if s.size]
+        # s holds positions in the unsorted array: its material is mats[s[0]]
+        return [(int(mats[s[0]]), s) for s in np.split(order, cuts) if s.size]
 
     def _transmittance(self, o, d, tmax, c):
         """Shadow-ray transmittance (m,) through cut-out surfaces (1 = unblocked)."""
