@@ -231,7 +231,7 @@ def _stack_to_graph(stack, path: str, file: str = "", baked=None, res: int = 0, 
                                        PatternNode)
 
     reader = PatternNode(f"{path}/texCoordReader", "UsdPrimvarReader_float2", {"varname": "st"},
-                         {"result": "float2"}, {"varname": "token"})
+                         {"result": "float2"}, {"varname": "string"})
     st_conn = Connection(reader.path, reader.id, "result", reader)
 
     def value(key, v, color):
@@ -422,7 +422,7 @@ def _add_normal(graph, rec):
     if not hasattr(b, "resolved") or not b.resolved:
         return
     reader = PatternNode(f"{graph.path}/normalReader", "UsdPrimvarReader_float2", {"varname": b.varname or "st"},
-                         {"result": "float2"}, {"varname": "token"})
+                         {"result": "float2"}, {"varname": "string"})
     node = PatternNode(f"{graph.path}/normalTexture", "UsdUVTexture",
                        {"file": Asset(b.resolved, b.resolved), "sourceColorSpace": "raw",
                         "scale": tuple(b.scale), "bias": tuple(b.bias), "wrapS": b.wrap_s, "wrapT": b.wrap_t,
@@ -440,7 +440,7 @@ def _add_mtlx_normal(graph, nmap):
     if not tex.exists:
         return
     reader = PatternNode(f"{graph.path}/normalReader", "UsdPrimvarReader_float2", {"varname": "st"},
-                         {"result": "float2"}, {"varname": "token"})
+                         {"result": "float2"}, {"varname": "string"})
     s = float(np.asarray(nmap.scale).ravel()[0]) if np.size(nmap.scale) else 1.0
     node = PatternNode(f"{graph.path}/normalTexture", "UsdUVTexture",
                        {"file": Asset(tex.file, tex.file), "sourceColorSpace": "raw",
