@@ -24,9 +24,14 @@ __all__ = ["main"]
 
 
 def _demo(args):
+    from usdsmits.errors import SmitsError
     from usdsmits.model.presets import PRESETS
     from usdsmits.preview import contact_sheet, render_graph_sphere, render_sphere, write_images
 
+    for flag, value in (("--size", args.size), ("--spp", args.spp), ("--trace-size", args.trace_size),
+                        ("--trace-spp", args.trace_spp)):
+        if value < 1:
+            raise SmitsError(f"{flag}: must be a positive integer, got {value}")
     os.makedirs(args.output, exist_ok=True)
     t0 = time.time()
     names = list(PRESETS)
@@ -46,18 +51,76 @@ def _demo(args):
     sheet, spots = contact_sheet(images, columns=columns)
     png = os.path.join(args.output, "materials.png")
     exr = os.path.join(args.output, "materials.exr")
-    try:
-        write_images(sheet, png, exr, labels=names, label_spots=spots)
-    except RuntimeError:
-        write_images(sheet, png, exr)
-    summary = {"materials": [n for n in names if n], "png": png, "exr": exr, "size": args.size, "spp": args.spp,
-               "seconds": round(time.time() - t0, 2)}
+    _write_sheet(write_images, sheet, png, exr, names, spots)
+    summary = {"materials": [n for n in names if n], "png": png, "exr": exr, "size": args.size, "spp": args.spp}
+    print(f"wrote {png} and {exr}")
+    if examples and not args.no_trace:
+        summary["shader_balls"] = _demo_shader_balls(args, examples, contact_sheet, write_images)
+    summary["seconds"] = round(time.time() - t0, 2)
     tmp = os.path.join(args.output, "summary.json.tmp")
     with open(tmp, "w") as fh:
         json.dump(summary, fh, indent=2)
     os.replace(tmp, os.path.join(args.output, "summary.json"))
-    print(f"wrote {png} and {exr}")
     return 0
+
+
+def _write_sheet(write_images, sheet, png, exr, labels, spots):
+    try:
+        write_images(sheet, png, exr, labels=labels, label_spots=spots)
+    except RuntimeError:  # render_text without a font: the sheet unlabeled
+        write_images(sheet, png, exr)
+
+
+#: Shader-ball contact sheet columns (the USD examples wrap onto more rows past this).
+SHADER_BALL_COLUMNS = 6
+
+
+def _demo_shader_balls(args, examples, contact_sheet, write_images):
+    """Path-trace each USD example on the shader ball of :mod:`usdsmits.demo_scene` (scenes kept in
+    OUT/scenes for usdview) and write OUT/shader_balls.png + .exr; returns the summary entry."""
+    import warnings
+
+    import numpy as np
+
+    from usdsmits.demo_scene import shader_ball_stage
+    from usdsmits.trace.integrator import RenderSettings, render
+
+    t0 = time.time()
+    folder = os.path.join(args.output, "scenes")
+    os.makedirs(folder, exist_ok=True)
+    settings = RenderSettings(width=args.trace_size, height=args.trace_size, spp=args.trace_spp, max_depth=4,
+                              seed=0, threads=os.cpu_count() or 1)
+
+    def one_line(message, category, filename, lineno, file=None, line=None):
+        print(f"usdsmits demo: warning: {str(message).splitlines()[0]}", file=sys.stderr)
+
+    images, labels, scenes, used = [], [], [], set()
+    for name, graph in examples:
+        stem = "".join(ch if ch.isalnum() else "_" for ch in name).strip("_") or "material"
+        base, k = stem, 1
+        while stem in used:  # several materials in one file
+            k += 1
+            stem = f"{base}_{k}"
+        used.add(stem)
+        scene = shader_ball_stage(os.path.join(folder, f"{stem}.usda"), graph)
+        t1 = time.time()
+        with warnings.catch_warnings():
+            warnings.simplefilter("always")
+            warnings.showwarning = one_line
+            result = render(scene, settings=settings)
+        images.append(result.aovs["beauty"].astype(np.float64))
+        labels.append(name)
+        scenes.append(scene)
+        print(f"traced {name} ({time.time() - t1:.1f} s)", file=sys.stderr)
+    columns = min(len(images), SHADER_BALL_COLUMNS)
+    sheet, spots = contact_sheet(images, columns=columns)
+    png = os.path.join(args.output, "shader_balls.png")
+    exr = os.path.join(args.output, "shader_balls.exr")
+    _write_sheet(write_images, sheet, png, exr, labels, spots)
+    print(f"wrote {png} and {exr}")
+    return {"materials": labels, "png": png, "exr": exr, "scenes": scenes, "columns": columns,
+            "size": args.trace_size, "spp": args.trace_spp, "max_depth": settings.max_depth,
+            "threads": settings.threads, "seconds": round(time.time() - t0, 2)}
 
 
 def _example_materials(folder):
@@ -99,13 +162,21 @@ def build_parser():
     sub = ap.add_subparsers(dest="verb", metavar="VERB")
     demo = sub.add_parser("demo", help="render the example materials to a contact sheet",
                           description="Render the example materials (copper, red plastic, rough rubber, brushed "
-                                      "aluminium, leaf) as spheres under a key light and a sky.")
+                                      "aluminium, leaf, and the USD examples) as analytic spheres under a key "
+                                      "light and a sky (materials.png), then path-trace each USD example on a "
+                                      "shader ball under a dome and a key light (shader_balls.png; the scenes are "
+                                      "kept in OUT/scenes).")
     demo.add_argument("-o", "--output", default="out", help="output folder (default: out)")
     demo.add_argument("--size", type=int, default=256, help="pixels per sphere (default: 256)")
     demo.add_argument("--spp", type=int, default=64, help="sky samples per pixel (default: 64)")
     demo.add_argument("--examples", default=_default_examples(),
                       help="folder of USD Smits materials to render as a second row (default: the repository's "
                            "examples/materials when present)")
+    demo.add_argument("--trace-size", type=int, default=176,
+                      help="pixels per shader ball, path-traced (default: 176, the width of the longest label)")
+    demo.add_argument("--trace-spp", type=int, default=24, help="path-traced samples per pixel (default: 24)")
+    demo.add_argument("--no-trace", action="store_true",
+                      help="skip the path-traced shader balls (shader_balls.png and OUT/scenes)")
     demo.set_defaults(run=_demo)
     env = sub.add_parser("env", help="print the lines that make usdview load the usdsmits plugin",
                          description="Print PXR_PLUGINPATH_NAME and PYTHONPATH lines for a shell "
@@ -117,6 +188,8 @@ def build_parser():
     from usdsmits.cli.render import add_parsers as add_render_parser
 
     add_render_parser(sub)
+    from usdsmits.cli.bake import add_parsers as add_bake_parser
+    add_bake_parser(sub)
     from usdsmits.cli.convert import add_parsers as add_convert_parser
 
     add_convert_parser(sub)

@@ -1,0 +1,921 @@
+"""``usdsmits bake``: standin bakes as resumable, farm-splittable jobs (DESIGN.md section 7).
+
+A bake of the prim ``--prim`` (default: the stage's defaultPrim) of ``INPUT`` into ``OUTDIR``:
+
+1. **Texels.**  Every mesh under the prim is rasterized in UV space (:func:`usdsmits.bake.rasterize`,
+   per UDIM tile, ``--resolution`` texels per tile side).  Texels are numbered in a fixed order:
+   mesh (scene order), UDIM tile (ascending), row-major within the tile; ``T`` texels in all.
+   A mesh without UVs is an error naming it unless ``auto_uv`` (xatlas; triangle meshes only, the
+   new st is authored on the standin).
+2. **Provenance.**  ``materialDigest`` = sha256 over the bound materials' network digests
+   (:func:`usdsmits.usd.material.network_digest` of every context they have) and the bytes of the
+   texture files their Smits networks read; ``geometryDigest`` = sha256 over the baked meshes'
+   triangles (positions, normals, st, tangents, material indices, prim paths) and, when
+   lighting or ao is baked, every triangle of the stage and its lights (occluders and emitters
+   change the result); ``settings`` = the JSON of the bake settings; the tool version.  The job
+   digest is the sha256 of the four.  When ``OUTDIR/<name>_standin.usda`` records the same four
+   in ``SmitsStandinAPI`` and every file it references exists, the bake is skipped (unless
+   ``force``).
+3. **Work tiles.**  ``tile=(K, N)`` bakes texels ``[K*T//N, (K+1)*T//N)`` into
+   ``OUTDIR/.work/<digest>/tile_K_of_N.npz`` (written to a temporary name, then renamed) and
+   stops; every random number is seeded from the texel's global index, and every per-texel
+   computation is pointwise, so the result does not depend on ``N``.  A full bake runs the tiles
+   ``0..N-1`` in one process (``N = ceil(T / tile_texels)``, or the ``N`` of tile files already in
+   the work folder) and skips those already present: a killed bake started again resumes.
+4. **Assembly** (:func:`merge`, automatic at the end of a full bake): the tile files (one complete
+   set ``0..N-1``) are concatenated, every product is written per mesh and UDIM tile as an image
+   (dilated with :func:`usdsmits.bake.dilate`, :func:`usdsmits.bake.default_padding` rings),
+   outputs that do not vary over the texels collapse to constants, the standin layer is written,
+   then the work folder is removed.  Files are written to temporary names and renamed: nothing
+   partial is ever at an output path, and a kill at any point followed by a rerun gives the
+   same files.  The input is only read.
+
+Standin layer (``OUTDIR/<name>_standin.usda``)
+---------------------------------------------
+::
+
+    def Xform "<name>" (variants = {standin = "standin"}; apiSchemas = [SmitsStandinAPI])
+        variantSet "standin":
+            "full":    references @<relative input>@</source/prim>
+            "standin": references @<relative input>@</source/prim>, and over every baked mesh
+                       (and its material GeomSubsets) material:binding = </<name>/StandinLooks/<mesh>>
+        def Scope "StandinLooks"
+            def Material "<mesh>"   outputs:smits:surface  (one SmitsSurface, textures)
+                                    outputs:surface        (UsdPreviewSurface)
+                                    outputs:mtlx:surface   (OpenPBR)
+
+The reference lives inside each variant so switching composes the source either way; the
+standin variant's local ``over`` binding opinions are stronger than the referenced ones (LIVRPS:
+a variant's own specs beat the arcs it introduces).  The materials are outside the variant set
+(unbound and harmless in ``full``).  Textures go to ``OUTDIR/<name>_textures/<mesh>_<key>.exr``
+(``.<UDIM>`` for meshes over several tiles; ``<mesh>_ao.png`` 8-bit), with ``--tx`` also a
+mipmapped ``.tx`` (OpenImageIO ``make_texture``) that the networks use instead.  EXR is half float
+(the normal map float).
+
+Products: ``material`` (always needed by the others' albedo), ``lighting`` (the emissive
+texture: ``emissiveColor`` of UsdPreviewSurface and of the Smits surface, ``emission_color``
+with ``emission_luminance`` 1 in OpenPBR; baked lighting is added to the material's own
+emission), ``ao`` (``occlusion`` of UsdPreviewSurface, plus the texture).  See
+:mod:`usdsmits.bake.products` for what each computes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import glob
+import hashlib
+import json
+import math
+import os
+import shutil
+import sys
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from usdsmits.bake.products import AO_DISTANCE, SUPERSAMPLE, check_products
+from usdsmits.errors import SmitsError
+
+__all__ = ["BakeSettings", "BakeReport", "bake", "merge", "standin_path", "TILE_TEXELS"]
+
+#: Texels per work tile of a full bake (the resume granularity).
+TILE_TEXELS = 65536
+WORK = ".work"
+
+
+@dataclass
+class BakeSettings:
+    resolution: int = 512
+    products: tuple = ("material",)
+    spp: int = 16
+    max_depth: int = 5
+    auto_uv: bool = False
+    tx: bool = False
+    supersample: int = SUPERSAMPLE
+    seed: int = 0
+
+    def check(self):
+        self.products = check_products(tuple(self.products))
+        for name in ("resolution", "spp", "max_depth", "supersample"):
+            v = getattr(self, name)
+            if int(v) != v or v < 1:
+                raise SmitsError(f"--{name.replace('_', '-')}: must be a positive integer, got {v!r}")
+        if self.resolution > 16384:
+            raise SmitsError(f"--resolution: at most 16384, got {self.resolution}")
+        return self
+
+    def as_dict(self, prim: str, lights_digest: str) -> dict:
+        d = dict(resolution=int(self.resolution), products=list(self.products), auto_uv=bool(self.auto_uv),
+                 tx=bool(self.tx), supersample=int(self.supersample), prim=prim, texture_format="exr-half")
+        if "lighting" in self.products or "ao" in self.products:
+            d.update(spp=int(self.spp), seed=int(self.seed))
+        if "lighting" in self.products:
+            d.update(max_depth=int(self.max_depth), lights=lights_digest)
+        if "ao" in self.products:
+            d.update(ao_distance=AO_DISTANCE)
+        return d
+
+
+@dataclass
+class BakeReport:
+    status: str                     # baked | skipped | tile | merged
+    output: str
+    digest: str = ""
+    texels: int = 0
+    tiles: str = ""
+    textures: list = field(default_factory=list)
+    constants: dict = field(default_factory=dict)
+    seconds: float = 0.0
+    notes: list = field(default_factory=list)
+
+    def as_dict(self):
+        return dataclasses.asdict(self)
+
+
+def standin_path(outdir: str, name: str) -> str:
+    return os.path.join(os.path.abspath(outdir), f"{name}_standin.usda")
+
+
+def _safe(name: str) -> str:
+    return "".join(c if c.isalnum() or c in "_-" else "_" for c in name) or "mesh"
+
+
+def _sha(*parts) -> str:
+    h = hashlib.sha256()
+    for p in parts:
+        if isinstance(p, np.ndarray):
+            h.update(str(p.dtype).encode() + str(p.shape).encode())
+            h.update(np.ascontiguousarray(p).tobytes())
+        else:
+            h.update(str(p).encode())
+        h.update(b"\0")
+    return h.hexdigest()
+
+
+def _file_sha(path: str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _atomic_write_bytes(path, data: bytes):
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, "wb") as fh:
+        fh.write(data)
+    os.replace(tmp, path)
+
+
+# ---------------------------------------------------------------------------------------------- the job
+
+class _Job:
+    """Everything a bake of one input needs, recomputed deterministically in every process."""
+
+    def __init__(self, source, outdir, prim, settings: BakeSettings, threads=1):
+        import warnings
+
+        from pxr import Usd, UsdGeom
+
+        from usdsmits.bake.raster import rasterize
+        from usdsmits.trace.scene import load_usd_scene
+
+        self.source = os.path.abspath(os.fspath(source))
+        self.outdir = os.path.abspath(os.fspath(outdir))
+        self.settings = settings.check()
+        self.threads = max(1, int(threads))
+        if not os.path.isfile(self.source):
+            raise SmitsError(f"{source}: no such file")
+        try:
+            stage = Usd.Stage.Open(self.source)
+        except Exception as exc:  # Tf.ErrorException
+            msg = str(exc).strip().splitlines()[-1] if str(exc).strip() else type(exc).__name__
+            raise SmitsError(f"{source}: cannot open as USD ({msg})") from None
+        if stage is None:
+            raise SmitsError(f"{source}: cannot open as USD")
+        self.stage = stage
+        if prim:
+            p = stage.GetPrimAtPath(prim) if prim.startswith("/") else None
+            if not p:
+                raise SmitsError(f"{source}: no prim {prim}")
+        else:
+            p = stage.GetDefaultPrim()
+            if not p:
+                roots = [c for c in stage.GetPseudoRoot().GetChildren() if c.IsDefined() and not c.IsAbstract()]
+                if not roots:
+                    raise SmitsError(f"{source}: no defaultPrim and no root prim to bake")
+                p = roots[0]
+        self.prim = p
+        self.prim_path = str(p.GetPath())
+        self.name = _safe(p.GetName())
+        self.up_axis = str(UsdGeom.GetStageUpAxis(stage))
+        self.mpu = float(UsdGeom.GetStageMetersPerUnit(stage))
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            self.scene = load_usd_scene(stage)
+        self.notes = sorted({str(w.message).splitlines()[0] for w in caught
+                             if not issubclass(w.category, DeprecationWarning)})
+        self.scene.source = self.source
+        prefix = self.prim_path.rstrip("/") + "/"
+        self.mesh_ids = [i for i, m in enumerate(self.scene.meshes)
+                         if m.path == self.prim_path or m.path.startswith(prefix)]
+        if not self.mesh_ids:
+            raise SmitsError(f"{source}: {self.prim_path}: no mesh to bake under this prim")
+        for i in self.mesh_ids:
+            m = self.scene.meshes[i]
+            if m.instance >= 0 or self.stage.GetPrimAtPath(m.path).IsInstanceProxy():
+                raise SmitsError(f"{source}: {m.path}: instanced geometry cannot be baked (make the prototype "
+                                 f"instanceable=false or bake the prototype)")
+            if not m.has_uv and not settings.auto_uv:
+                raise SmitsError(f"{source}: {m.path}: mesh has no texture coordinates (primvars:st) to bake "
+                                 f"into; author UVs or use --auto-uv")
+        # rasters
+        self.rasters = []
+        res = int(settings.resolution)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            for i in self.mesh_ids:
+                self.rasters.append(rasterize(self.scene, i, res, auto_uv=settings.auto_uv))
+        self.notes += sorted({str(w.message).splitlines()[0] for w in caught
+                              if not issubclass(w.category, DeprecationWarning)})
+        self.counts = [r.covered_texels for r in self.rasters]
+        self.offsets = np.concatenate([[0], np.cumsum(self.counts)]).astype(np.int64)
+        self.total = int(self.offsets[-1])
+        if self.total == 0:
+            raise SmitsError(f"{source}: {self.prim_path}: the meshes cover no texel at resolution {res}")
+        names, used = [], set()
+        for i in self.mesh_ids:
+            base = _safe(self.scene.meshes[i].path.rsplit("/", 1)[-1])
+            nm, k = base, 1
+            while nm in used:
+                k += 1
+                nm = f"{base}_{k}"
+            used.add(nm)
+            names.append(nm)
+        self.mesh_names = names
+        self._texels = {}
+        self._digests()
+
+    # -- provenance
+    def _digests(self):
+        from usdsmits.conversion import _graph_textures
+        from usdsmits.usd.material import read_material
+
+        sc = self.scene
+        mats = set()
+        geo = []
+        for i in self.mesh_ids:
+            m = sc.meshes[i]
+            sl = slice(m.first, m.first + m.count)
+            mats.update(int(x) for x in np.unique(sc.material[sl]))
+            geo += [m.path, sc.positions[sl], sc.normals[sl], sc.st[sl], sc.tangents[sl], sc.material[sl]]
+        mparts = []
+        for mi in sorted(mats):
+            if mi < 0:
+                mparts.append("<unbound>")
+                continue
+            path = sc.materials[mi]
+            prim = self.stage.GetPrimAtPath(path)
+            from usdsmits.usd.material import network_digest
+            for ctx in ("smits", "mtlx", "universal"):
+                out = "outputs:surface" if ctx == "universal" else f"outputs:{ctx}:surface"
+                attr = prim.GetAttribute(out) if prim else None
+                if attr and attr.HasAuthoredConnections():
+                    mparts.append(f"{path}:{ctx}:{network_digest(prim, ctx)}")
+            if prim and prim.GetAttribute("outputs:smits:surface"):
+                try:
+                    files, _ = _graph_textures(read_material(prim))
+                except SmitsError:
+                    files = []
+                for f, _t in sorted(files):
+                    if os.path.isfile(f):
+                        mparts.append(f"{os.path.basename(f)}:{_file_sha(f)}")
+        self.material_digest = _sha(*mparts)
+        lights = ""
+        if "lighting" in self.settings.products or "ao" in self.settings.products:
+            geo += ["scene", sc.positions]
+        if "lighting" in self.settings.products:
+            lights = self._lights_digest()
+            geo += ["lights", lights]
+        self.geometry_digest = _sha(*geo)
+        self.settings_dict = self.settings.as_dict(self.prim_path, lights)
+        self.settings_json = json.dumps(self.settings_dict, sort_keys=True, separators=(",", ":"))
+        from usdsmits import __version__
+        self.version = __version__
+        self.digest = _sha(self.material_digest, self.geometry_digest, self.settings_json, self.version)
+
+    def _lights_digest(self):
+        from usdsmits.trace.lights import load_lights
+
+        lights = self.lights()
+        parts = []
+        for lt in lights:
+            parts.append(type(lt).__name__)
+            for k, v in sorted(vars(lt).items()):
+                if isinstance(v, (int, float, str, bool)) or isinstance(v, np.ndarray):
+                    parts.append(f"{k}={np.asarray(v).round(9).tolist() if isinstance(v, np.ndarray) else v}")
+        del load_lights
+        return _sha(*parts)
+
+    def lights(self):
+        if not hasattr(self, "_lights"):
+            from usdsmits.trace.lights import default_dome, load_lights
+            self._lights = load_lights(self.stage, add_default_dome=False) or [default_dome()]
+        return self._lights
+
+    # -- paths
+    @property
+    def output(self):
+        return standin_path(self.outdir, self.name)
+
+    @property
+    def workdir(self):
+        return os.path.join(self.outdir, WORK, self.digest[:24])
+
+    @property
+    def texdir(self):
+        return os.path.join(self.outdir, f"{self.name}_textures")
+
+    def tile_file(self, k, n):
+        return os.path.join(self.workdir, f"tile_{k}_of_{n}.npz")
+
+    # -- texels of one mesh, concatenated over its UDIM tiles
+    def texels(self, j):
+        if j not in self._texels:
+            r = self.rasters[j]
+            tiles = [r.tiles[t] for t in sorted(r.tiles)]
+            cat = lambda key: np.concatenate([getattr(t, key) for t in tiles])  # noqa: E731
+            self._texels[j] = dict(st=cat("st").astype(np.float64), position=cat("position"),
+                                   normal=cat("normal"), tangent=cat("tangent"), triangle=cat("triangle"))
+        return self._texels[j]
+
+    def up_to_date(self) -> bool:
+        from pxr import Sdf
+
+        out = self.output
+        if not os.path.isfile(out):
+            return False
+        try:
+            layer = Sdf.Layer.OpenAsAnonymous(out)
+        except Exception:
+            return False
+        if layer is None:
+            return False
+        spec = layer.GetPrimAtPath(f"/{self.name}")
+        if spec is None:
+            return False
+
+        def val(name):
+            a = spec.attributes.get(f"smits:standin:{name}")
+            return a.default if a is not None else None
+
+        if (val("materialDigest"), val("geometryDigest"), val("settings"), val("toolVersion")) != \
+                (self.material_digest, self.geometry_digest, self.settings_json, self.version):
+            return False
+        return all(os.path.exists(p) for p in _layer_assets(layer, os.path.dirname(out)))
+
+
+def _layer_assets(layer, folder):
+    from pxr import Sdf
+
+    found = []
+
+    def visit(path):
+        if path.IsPropertyPath():
+            spec = layer.GetPropertyAtPath(path)
+            if isinstance(spec, Sdf.AttributeSpec) and spec.typeName == Sdf.ValueTypeNames.Asset:
+                v = spec.default
+                if v is not None and getattr(v, "path", ""):
+                    found.append(os.path.normpath(os.path.join(folder, v.path)))
+
+    layer.Traverse(Sdf.Path.absoluteRootPath, visit)
+    return found
+
+
+# ---------------------------------------------------------------------------------------------- tiles
+
+def _tile_range(total, k, n):
+    return (k * total) // n, ((k + 1) * total) // n
+
+
+def _compute_tile(job: _Job, k, n, tracer_box, progress):
+    from usdsmits.bake.products import (EVAL_BLOCK, Tracer, ao_product, fitted_albedo, lighting_product,
+                                        material_products, material_sources)
+
+    a, b = _tile_range(job.total, k, n)
+    s = job.settings
+    if "sources" not in tracer_box:
+        tracer_box["sources"] = material_sources(job.scene, job.stage)
+    sources = tracer_box["sources"]
+    need_trace = "lighting" in s.products or "ao" in s.products
+    if need_trace and "tracer" not in tracer_box:
+        tracer_box["tracer"] = Tracer(job.scene, job.stage, job.lights(), s.spp, s.max_depth, job.threads, s.seed)
+    out = {}
+    strings = {}
+    for j in range(len(job.mesh_ids)):
+        lo, hi = max(a, int(job.offsets[j])), min(b, int(job.offsets[j + 1]))
+        if lo >= hi:
+            continue
+        tex = job.texels(j)
+        r = job.rasters[j]
+        for c0 in range(lo, hi, EVAL_BLOCK):
+            c1 = min(hi, c0 + EVAL_BLOCK)
+            sl = slice(c0 - int(job.offsets[j]), c1 - int(job.offsets[j]))
+            tri = tex["triangle"][sl]
+            arrays, strs = material_products(sources, job.scene.material[tri], tex["st"][sl], tex["position"][sl],
+                                             r.width, r.height, s.supersample)
+            if "lighting" in s.products:
+                alb = fitted_albedo(arrays)
+                arrays["lighting"], arrays["radiance"] = lighting_product(
+                    tracer_box["tracer"], c0, tex["position"][sl], tex["normal"][sl], tex["tangent"][sl], tri, alb)
+            if "ao" in s.products:
+                arrays["ao"] = ao_product(tracer_box["tracer"], c0, tex["position"][sl], tex["normal"][sl],
+                                          tex["tangent"][sl], tri)
+            for key, v in arrays.items():
+                out.setdefault(f"{j}/{key}", []).append(np.asarray(v, np.float64))
+            for key, v in strs.items():
+                sk = f"{j}/{key}"
+                if not (key == "preview.opacity_mode" and strings.get(sk) == "presence"):
+                    strings[sk] = v
+            if progress is not None:
+                progress(c1 - c0)
+    data = {key: np.concatenate(v) for key, v in out.items()}
+    data["__strings__"] = np.array(json.dumps(strings, sort_keys=True))
+    data["__range__"] = np.array([a, b], np.int64)
+    os.makedirs(job.workdir, exist_ok=True)
+    path = job.tile_file(k, n)
+    tmp = f"{path[:-4]}.tmp{os.getpid()}.npz"
+    np.savez(tmp, **data)
+    os.replace(tmp, path)
+    return path
+
+
+def _existing_n(job: _Job):
+    """N of the tile files already in the work folder (the one with most tiles), or None."""
+    found = {}
+    for p in glob.glob(os.path.join(job.workdir, "tile_*_of_*.npz")):
+        parts = os.path.basename(p)[:-4].split("_")
+        try:
+            k, n = int(parts[1]), int(parts[3])
+        except (IndexError, ValueError):
+            continue
+        if 0 <= k < n:
+            found.setdefault(n, set()).add(k)
+    if not found:
+        return None, {}
+    n = max(found, key=lambda x: (len(found[x]) / x, x))
+    return n, found
+
+
+def _write_manifest(job: _Job):
+    os.makedirs(job.workdir, exist_ok=True)
+    path = os.path.join(job.workdir, "manifest.json")
+    if os.path.exists(path):
+        return
+    data = dict(source=job.source, prim=job.prim_path, settings=dataclasses.asdict(job.settings), digest=job.digest,
+                texels=job.total)
+    data["settings"]["products"] = list(job.settings.products)
+    _atomic_write_bytes(path, (json.dumps(data, indent=2, sort_keys=True) + "\n").encode())
+
+
+def _bar(total, enabled, desc):
+    if enabled is False or total == 0:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="texel", unit_scale=True, file=sys.stderr, leave=False,
+                disable=None if enabled is None else False)
+
+
+def _set_threads(threads):
+    import numba
+    try:
+        numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
+    except Exception:  # pragma: no cover
+        pass
+    try:
+        import OpenImageIO as oiio
+        oiio.attribute("threads", max(1, int(threads)))
+    except Exception:  # pragma: no cover
+        pass
+
+
+def bake(source, outdir, *, prim=None, settings: BakeSettings | None = None, tile=None, threads=1, force=False,
+         progress=None, tile_texels=TILE_TEXELS) -> BakeReport:
+    """Bake the standin of ``prim`` of ``source`` into ``outdir`` (see the module text).
+
+    ``tile``: ``(K, N)`` bakes one share of the texels into the work folder and returns (status
+    ``tile``); assemble with :func:`merge`.  ``force``: bake even when the standin is up to date.
+    ``progress``: a progress bar on stderr (None: when stderr is a terminal).
+    """
+    t0 = time.time()
+    settings = settings or BakeSettings()
+    outdir = os.path.abspath(os.fspath(outdir))
+    if os.path.exists(outdir) and not os.path.isdir(outdir):
+        raise SmitsError(f"{outdir}: -o must be a folder")
+    if tile is not None:
+        k, n = (int(x) for x in tile)
+        if not (n >= 1 and 0 <= k < n):
+            raise SmitsError(f"--tile: expected K/N with 0 <= K < N, got {k}/{n}")
+    _set_threads(threads)
+    job = _Job(source, outdir, prim, settings, threads)
+    src_real = os.path.realpath(job.source)
+    if os.path.realpath(job.output) == src_real:
+        raise SmitsError(f"{job.output}: refusing to write over the input {job.source}")
+    if not force and job.up_to_date():
+        return BakeReport("skipped", job.output, job.digest, job.total, notes=["up to date (SmitsStandinAPI digests "
+                                                                                "match)"],
+                          seconds=round(time.time() - t0, 3))
+    os.makedirs(outdir, exist_ok=True)
+    if force and tile is None and os.path.isdir(job.workdir):
+        shutil.rmtree(job.workdir)
+    _write_manifest(job)
+    box = {}
+    if tile is not None:
+        k, n = tile
+        a, b = _tile_range(job.total, k, n)
+        if not os.path.exists(job.tile_file(k, n)):
+            bar = _bar(b - a, progress, f"bake {k}/{n}")
+            try:
+                _compute_tile(job, k, n, box, bar.update if bar else None)
+            finally:
+                if bar is not None:
+                    bar.close()
+        return BakeReport("tile", job.tile_file(k, n), job.digest, b - a, tiles=f"{k}/{n}",
+                          seconds=round(time.time() - t0, 3), notes=job.notes)
+    n, found = _existing_n(job)
+    if n is None:
+        n = max(1, math.ceil(job.total / max(1, int(tile_texels))))
+    have = found.get(n, set())
+    todo = [k for k in range(n) if k not in have]
+    left = sum(_tile_range(job.total, k, n)[1] - _tile_range(job.total, k, n)[0] for k in todo)
+    bar = _bar(left, progress, "bake")
+    try:
+        for k in todo:
+            _compute_tile(job, k, n, box, bar.update if bar else None)
+    finally:
+        if bar is not None:
+            bar.close()
+    rep = _assemble(job, n)
+    rep.status = "baked"
+    rep.seconds = round(time.time() - t0, 3)
+    return rep
+
+
+def merge(outdir, *, threads=1, progress=None) -> BakeReport:
+    """Assemble the standin from the complete tile sets in ``outdir/.work`` (after ``--tile`` tasks)."""
+    t0 = time.time()
+    outdir = os.path.abspath(os.fspath(outdir))
+    manifests = sorted(glob.glob(os.path.join(outdir, WORK, "*", "manifest.json")))
+    if not manifests:
+        raise SmitsError(f"{outdir}: nothing to merge (no {WORK}/<digest>/manifest.json; run the --tile tasks first)")
+    _set_threads(threads)
+    reports = []
+    for mpath in manifests:
+        with open(mpath) as fh:
+            man = json.load(fh)
+        st = dict(man["settings"])
+        st["products"] = tuple(st["products"])
+        job = _Job(man["source"], outdir, man["prim"], BakeSettings(**st), threads)
+        if job.digest != man["digest"]:
+            raise SmitsError(f"{man['source']}: the input or its materials changed since the tiles in "
+                             f"{os.path.dirname(mpath)} were baked; bake again")
+        n, found = _existing_n(job)
+        complete = [m for m, ks in found.items() if len(ks) == m]
+        if not complete:
+            missing = (", ".join(f"{k}/{n}" for k in range(n) if k not in found.get(n, set()))) if n else "all"
+            raise SmitsError(f"{job.workdir}: tiles missing ({missing}); run those --tile tasks first")
+        rep = _assemble(job, max(complete))
+        rep.status = "merged"
+        rep.seconds = round(time.time() - t0, 3)
+        reports.append(rep)
+    return reports[0] if len(reports) == 1 else BakeReport("merged", ", ".join(r.output for r in reports),
+                                                            textures=sum((r.textures for r in reports), []))
+
+
+# ---------------------------------------------------------------------------------------------- assembly
+
+class _TextureWriter:
+    """The ``baker`` interface of :mod:`usdsmits.conversion` (``write(name, key, values, res)``) for
+    per-texel values of one mesh: scattered into its UDIM tile images, dilated, written atomically."""
+
+    def __init__(self, folder, raster, tx):
+        self.folder = folder
+        self.raster = raster
+        self.tx = tx
+        self.written: list[str] = []
+
+    def write(self, name, key, values, res=None):
+        import OpenImageIO as oiio
+
+        from usdsmits.bake.raster import default_padding, dilate
+
+        os.makedirs(self.folder, exist_ok=True)
+        v = np.asarray(values, np.float64)
+        tiles = [self.raster.tiles[t] for t in sorted(self.raster.tiles)]
+        if v.shape[0] != sum(t.count for t in tiles):
+            raise SmitsError(f"{name} {key}: {v.shape[0]} values for {sum(t.count for t in tiles)} texels")
+        png = key == "ao"
+        ext = ".png" if png else ".exr"
+        udim = len(tiles) > 1 or tiles[0].tile != 1001
+        stem = f"{_safe(name)}_{key}"
+        authored = os.path.join(self.folder, f"{stem}.<UDIM>{ext}" if udim else f"{stem}{ext}")
+        off = 0
+        for t in tiles:
+            part = v[off:off + t.count]
+            off += t.count
+            img = t.image(part, dtype=np.float32)
+            img = dilate(img, t.mask, default_padding((t.width, t.height)))
+            path = authored.replace("<UDIM>", str(t.tile))
+            if png:
+                data = np.clip(np.round(img * 255.0), 0, 255).astype(np.uint8)
+                spec = oiio.ImageSpec(t.width, t.height, img.shape[2], oiio.UINT8)
+            else:
+                data = np.ascontiguousarray(img, np.float32)
+                spec = oiio.ImageSpec(t.width, t.height, img.shape[2], oiio.FLOAT if key == "normal" else oiio.HALF)
+                spec.attribute("compression", "zip")
+            buf = oiio.ImageBuf(spec)
+            buf.set_pixels(oiio.ROI(), np.ascontiguousarray(data))
+            tmp = f"{path[:-len(ext)]}.tmp{os.getpid()}{ext}"
+            if not buf.write(tmp):
+                raise SmitsError(f"{path}: cannot write texture: {buf.geterror()}")
+            os.replace(tmp, path)
+            self.written.append(path)
+            if self.tx:
+                txp = path[:-len(ext)] + ".tx"
+                ttmp = f"{path[:-len(ext)]}.tmp{os.getpid()}.tx"
+                cfg = oiio.ImageSpec()
+                cfg.attribute("maketx:filtername", "box")
+                cfg.attribute("maketx:fixnan", "box3")
+                if not oiio.ImageBufAlgo.make_texture(oiio.MakeTxTexture, path, ttmp, cfg):
+                    raise SmitsError(f"{txp}: make_texture failed: {oiio.geterror()}")
+                os.replace(ttmp, txp)
+                self.written.append(txp)
+        if self.tx:
+            return authored[:-len(ext)] + ".tx"
+        return authored
+
+
+def _load_tiles(job: _Job, n):
+    per_mesh = [dict() for _ in job.mesh_ids]
+    strings = [dict() for _ in job.mesh_ids]
+    for k in range(n):
+        with np.load(job.tile_file(k, n)) as z:
+            a, b = (int(x) for x in z["__range__"])
+            if (a, b) != _tile_range(job.total, k, n):
+                raise SmitsError(f"{job.tile_file(k, n)}: texel range {a}..{b} does not match this bake")
+            strs = json.loads(str(z["__strings__"]))
+            for key in z.files:
+                if key.startswith("__"):
+                    continue
+                j, name = key.split("/", 1)
+                per_mesh[int(j)].setdefault(name, []).append(z[key])
+            for key, v in strs.items():
+                j, name = key.split("/", 1)
+                d = strings[int(j)]
+                if not (name == "preview.opacity_mode" and d.get(name) == "presence"):
+                    d[name] = v
+    out = []
+    for j in range(len(job.mesh_ids)):
+        arrays = {k: np.concatenate(v) for k, v in per_mesh[j].items()}
+        for k, v in arrays.items():
+            if v.shape[0] != job.counts[j]:
+                raise SmitsError(f"{job.workdir}: mesh {job.mesh_names[j]} has {v.shape[0]} texels of {k}, "
+                                 f"expected {job.counts[j]}")
+        out.append((arrays, strings[j]))
+    return out
+
+
+def _params(cls, arrays, prefix, strings, bool_fields=()):
+    kw = {}
+    for f in dataclasses.fields(cls):
+        if not f.init:
+            continue
+        key = f"{prefix}.{f.name}"
+        if key in strings:
+            kw[f.name] = strings[key]
+        elif key in arrays:
+            v = arrays[key]
+            kw[f.name] = v > 0.5 if f.name in bool_fields else v
+    return cls(**kw)
+
+
+def _assemble(job: _Job, n) -> BakeReport:
+    from pxr import Sdf, Usd, UsdGeom, UsdShade
+
+    from usdsmits.conversion import _is_constant, _mtlx_outputs, _preview_outputs
+    from usdsmits.converters import mtlx_usd, openpbr, preview_surface, preview_usd
+    from usdsmits.output_layer import commit_layer, discard_layer, new_layer, relative_asset
+    from usdsmits.usd.material import write_material
+
+    data = _load_tiles(job, n)
+    out = job.output
+    s = job.settings
+    layer = new_layer(out, default_prim=job.name, up_axis=job.up_axis, meters_per_unit=job.mpu)
+    written, constants = [], {}
+    try:
+        stage = Usd.Stage.Open(layer)
+        root_path = f"/{job.name}"
+        root = stage.DefinePrim(root_path, job.prim.GetTypeName() or "Xform")
+        kind = Usd.ModelAPI(job.prim).GetKind()
+        if kind:
+            Usd.ModelAPI(root).SetKind(kind)
+        looks = stage.DefinePrim(f"{root_path}/StandinLooks", "Scope")
+        del looks
+        mat_paths = []
+        for j, (arrays, strings) in enumerate(data):
+            mname = job.mesh_names[j]
+            mpath = f"{root_path}/StandinLooks/{mname}"
+            mat_paths.append(mpath)
+            writer = _TextureWriter(job.texdir, job.rasters[j], s.tx)
+            count = job.counts[j]
+            lighting = arrays.get("lighting")
+            # normal map (tangent space, encoded *0.5+0.5)
+            nrm = arrays["normal"]
+            flat = np.allclose(nrm, [0.0, 0.0, 1.0], atol=1e-5)
+            normal_path = None if flat else writer.write(mname, "normal", np.clip(nrm * 0.5 + 0.5, 0, 1))
+            # Smits (single layer): the source of truth, written first (creates the Material)
+            graph = _smits_graph(job, mpath, arrays, lighting, normal_path, writer, mname, constants)
+            write_material(stage, mpath, graph)
+            # UsdPreviewSurface
+            prev = _params(preview_surface.PreviewSurfaceParams, arrays, "preview", strings)
+            if lighting is not None:
+                prev = prev.replace(emissive_color=np.asarray(prev.emissive_color, np.float64) + lighting)
+            consts, textures = _preview_outputs(prev, mname, count, writer, normal_path, "st")
+            if "ao" in arrays:      # its own 8-bit PNG (or a constant), bound to occlusion
+                ao = np.clip(arrays["ao"], 0.0, 1.0)
+                if _is_constant(ao):
+                    consts["occlusion"] = float(ao[0])
+                else:
+                    p = writer.write(mname, "ao", ao)
+                    textures["occlusion"] = preview_usd.TextureBinding(p, "r", source_color_space="raw", resolved=p,
+                                                                       varname="st", wrap_s="repeat",
+                                                                       wrap_t="repeat")
+            for key in ("use_specular_workflow",):
+                if key in consts:
+                    consts[key] = int(round(float(consts[key])))
+            preview_usd.author_preview_network(layer, mpath, consts, textures)
+            constants[f"{mname}:preview"] = {k: v for k, v in consts.items() if k not in textures}
+            # OpenPBR
+            opbr = _params(openpbr.OpenPBRParams, arrays, "openpbr", strings, bool_fields=("geometry_thin_walled",))
+            if lighting is not None:
+                em = np.asarray(opbr.emission_luminance, np.float64)[:, None] * np.asarray(opbr.emission_color)
+                em = em + lighting
+                opbr = dataclasses.replace(opbr, emission_luminance=np.ones(count), emission_color=em)
+            opbr = dataclasses.replace(opbr, geometry_thin_walled=bool(np.any(np.asarray(opbr.geometry_thin_walled))))
+            cparams, mtex = _mtlx_outputs(opbr, mname, count, writer, normal_path, "open_pbr")
+            mtlx_usd.author_mtlx_network(layer, mpath, cparams, model="open_pbr", textures=mtex or None)
+            written += writer.written
+        _author_root(stage, job, root, mat_paths)
+        # AO / lighting textures are referenced by the networks; nothing else to write
+        commit_layer(layer, out)
+    except BaseException:
+        discard_layer(layer)
+        raise
+    shutil.rmtree(job.workdir, ignore_errors=True)
+    work = os.path.join(job.outdir, WORK)
+    if os.path.isdir(work) and not os.listdir(work):
+        os.rmdir(work)
+    del Sdf, UsdGeom, UsdShade, relative_asset
+    return BakeReport("baked", out, job.digest, job.total, tiles=f"{n}", textures=sorted(set(written)),
+                      constants=_jsonable(constants), notes=job.notes)
+
+
+def _jsonable(v):
+    if isinstance(v, dict):
+        return {k: _jsonable(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, (np.floating, np.integer)):
+        return v.item()
+    return v
+
+
+def _smits_graph(job, mpath, arrays, lighting, normal_path, writer, mname, constants):
+    """A one-layer Smits MaterialGraph: constants where the fitted values do not vary, else textures."""
+    from usdsmits.conversion import _is_constant
+    from usdsmits.model.params import PARAM_SPECS
+    from usdsmits.usd.material import SURFACE_INPUTS, Asset, Connection, LayerRecord, MaterialGraph, PatternNode
+
+    reader = PatternNode(f"{mpath}/texCoordReader", "UsdPrimvarReader_float2", {"varname": "st"},
+                         {"result": "float2"}, {"varname": "string"})
+    st_conn = Connection(reader.path, reader.id, "result", reader)
+    consts = {}
+
+    def texture(key, arr, color, scale=None, bias=None):
+        path = writer.write(mname, key, arr)
+        inputs = {"file": Asset(_rel(path, job.outdir), path), "st": st_conn, "sourceColorSpace": "raw", "wrapS": "repeat",
+                  "wrapT": "repeat"}
+        types = {"file": "asset", "sourceColorSpace": "token", "wrapS": "token", "wrapT": "token"}
+        if scale is not None:
+            inputs.update(scale=scale, bias=bias)
+            types.update(scale="float4", bias="float4")
+        node = PatternNode(f"{mpath}/{key}Texture", "UsdUVTexture", inputs, {"rgb": "float3", "r": "float"}, types)
+        return Connection(node.path, node.id, "rgb" if color else "r", node)
+
+    def value(key, arr, color, is_bool=False):
+        arr = np.asarray(arr, np.float64)
+        if is_bool:
+            v = bool(np.any(arr > 0.5))
+            consts[key] = v
+            return v
+        if _is_constant(arr):
+            v = tuple(float(x) for x in arr[0]) if color else float(arr[0])
+            consts[key] = v
+            return v
+        return texture(f"smits_{key}", arr, color)
+
+    rec = LayerRecord(path="", mode="over")
+    for spec in PARAM_SPECS:
+        rec.inputs[spec.name] = value(spec.name, arrays[f"smits.{spec.name}"], spec.kind == "color",
+                                      spec.kind == "bool")
+    if normal_path:
+        node = PatternNode(f"{mpath}/normalTexture", "UsdUVTexture",
+                           {"file": Asset(_rel(normal_path, job.outdir), normal_path), "st": st_conn, "sourceColorSpace": "raw",
+                            "scale": (2.0, 2.0, 2.0, 1.0), "bias": (-1.0, -1.0, -1.0, 0.0), "wrapS": "repeat",
+                            "wrapT": "repeat"},
+                           {"rgb": "float3"},
+                           {"file": "asset", "sourceColorSpace": "token", "scale": "float4", "bias": "float4",
+                            "wrapS": "token", "wrapT": "token"})
+        rec.inputs["normal"] = Connection(node.path, node.id, "rgb", node)
+    em = np.asarray(arrays["smits_surface.emissive_color"], np.float64)
+    if lighting is not None:
+        em = em + lighting
+    surface = {k: s[2] for k, s in SURFACE_INPUTS.items()}
+    surface["emissive_color"] = value("emissive_color", em, True)
+    surface["opacity"] = value("opacity", arrays["smits_surface.opacity"], False)
+    constants[f"{mname}:smits"] = consts
+    return MaterialGraph([rec], surface=surface, path=mpath, file=job.output)
+
+
+def _rel(path, folder):
+    rel = os.path.relpath(path, folder).replace(os.sep, "/")
+    return rel if rel.startswith("../") else "./" + rel
+
+
+def _author_root(stage, job: _Job, root, mat_paths):
+    from pxr import Sdf, Usd, UsdGeom, UsdShade
+
+    from usdsmits.output_layer import relative_asset
+
+    V = Sdf.ValueTypeNames
+    root.AddAppliedSchema("SmitsStandinAPI")
+    rel_src = relative_asset(job.source, job.outdir)
+
+    def put(name, tname, value):
+        attr = root.CreateAttribute(f"smits:standin:{name}", tname, False, Sdf.VariabilityUniform)
+        attr.Set(value)
+
+    put("sourceAsset", V.Asset, Sdf.AssetPath(rel_src))
+    put("sourcePrim", V.String, job.prim_path)
+    put("materialDigest", V.String, job.material_digest)
+    put("geometryDigest", V.String, job.geometry_digest)
+    put("settings", V.String, job.settings_json)
+    put("toolVersion", V.String, job.version)
+    put("bakedAt", V.String, time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
+    vset = root.GetVariantSets().AddVariantSet("standin")
+    vset.AddVariant("full")
+    vset.AddVariant("standin")
+    vset.SetVariantSelection("full")
+    with vset.GetVariantEditContext():
+        root.GetReferences().AddReference(rel_src, Sdf.Path(job.prim_path))
+    vset.SetVariantSelection("standin")
+    base = job.prim_path.rstrip("/")
+    with vset.GetVariantEditContext():
+        root.GetReferences().AddReference(rel_src, Sdf.Path(job.prim_path))
+        for j, i in enumerate(job.mesh_ids):
+            src_path = job.scene.meshes[i].path
+            dst = f"/{job.name}{src_path[len(base):]}"
+            mat = UsdShade.Material(stage.GetPrimAtPath(mat_paths[j]))
+            prim = stage.OverridePrim(dst)
+            UsdShade.MaterialBindingAPI.Apply(prim).Bind(mat)
+            src_prim = job.stage.GetPrimAtPath(src_path)
+            for sub in UsdShade.MaterialBindingAPI(src_prim).GetMaterialBindSubsets():
+                sp = stage.OverridePrim(f"{dst}{str(sub.GetPrim().GetPath())[len(src_path):]}")
+                UsdShade.MaterialBindingAPI.Apply(sp).Bind(mat)
+            r = job.rasters[j]
+            if r.st is not None:
+                _author_auto_uv(job, prim, src_prim, i, r)
+    del Usd, UsdGeom
+
+
+def _author_auto_uv(job, prim, src_prim, mesh_index, raster):
+    """The xatlas st of an auto-unwrapped triangle mesh as a faceVarying primvars:st on the standin."""
+    from pxr import Sdf, UsdGeom, Vt
+
+    mesh = UsdGeom.Mesh(src_prim)
+    counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get() or [], np.int64)
+    holes = mesh.GetHoleIndicesAttr().Get()
+    left = mesh.GetOrientationAttr().Get() == "leftHanded"
+    xf = np.array(UsdGeom.Xformable(src_prim).ComputeLocalToWorldTransform(0), np.float64)
+    flip = left != (np.linalg.det(xf[:3, :3]) < 0)
+    if not (counts.size and np.all(counts == 3) and not holes and len(counts) == raster.count):
+        raise SmitsError(f"{job.source}: {src_prim.GetPath()}: --auto-uv needs a mesh of triangles only (no holes, "
+                         f"no degenerate faces) so the new st can be authored face-varying; triangulate it first")
+    st = np.asarray(raster.st, np.float64)
+    if flip:
+        st = st[:, [0, 2, 1]]
+    pv = UsdGeom.PrimvarsAPI(prim).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray,
+                                                 UsdGeom.Tokens.faceVarying)
+    pv.Set(Vt.Vec2fArray.FromNumpy(st.reshape(-1, 2).astype(np.float32)))

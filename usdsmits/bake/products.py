@@ -1,0 +1,527 @@
+"""Per-texel bake products (DESIGN.md section 7): the collapsed material, view-independent lighting,
+ambient occlusion.
+
+Every function here works on a run of texels (a slice of the global texel numbering, see
+:mod:`usdsmits.bake.job`) and is *pointwise*: a texel's result depends only on the texel (its
+surface point, its material, its global index for the random numbers), never on which other
+texels are computed with it, so a bake split into any number of tiles gives the same values.
+
+Material
+--------
+The bound material's network is evaluated at the texel with the texel footprint
+(``dst_dx = (1/width, 0)``, ``dst_dy = (0, 1/height)``: OpenImageIO MIP filtering through
+:mod:`usdsmits.patterns`) in the *tangent frame* (normal +z, tangent +x, bitangent +y), so layer
+normals come back in tangent space, as the baked normal map stores them.
+
+*Normal-map variance* (Toksvig).  When a layer's normal is connected (a normal map), the layer is
+also evaluated at ``SUPERSAMPLE x SUPERSAMPLE`` sub-texel points (st offsets on a regular grid,
+footprint ``1 / (SUPERSAMPLE * width)``) and its tangent-space normals averaged to ``n̄``.  With
+``σ² = (1 − |n̄|) / |n̄|`` (Toksvig's variance of the normal's slope per axis) the layer's lobes
+are widened before fitting: a Smits highlight lobe is ``exp(−p sin²θh)`` with ``p = ln 10 /
+sin²(c/2)`` (:func:`usdsmits.model.constants.cone_to_exponent`), whose half-vector slope variance
+per axis is ``1 / (2p)``; adding the normal variance gives ``1/p' = 1/p + 2σ²``, and the layer's
+roughness becomes the ``ρ' ≥ ρ`` whose broad specular cone ``c_S(ρ') = 3° + 57°ρ'`` has that
+exponent (clamped to 1).  The fit then sees flat layers (normal +z) with the widened roughness,
+and the normalized mean normal of the *top-most* layer with a normal map is baked as the
+tangent-space normal map (the targets hold one normal).
+
+The stack (widened, flattened) is fitted per texel with :mod:`usdsmits.converters.fit`:
+``smits_to_preview(stack, exact=False)`` (the textbook UsdPreviewSurface, as ``usdsmits
+convert`` does), ``smits_to_openpbr(stack)``, and the single-layer Smits network is
+``openpbr_to_smits`` of the fitted OpenPBR parameters (one Smits layer, the coat as its reflection
+lobe).
+
+Lighting
+--------
+View-independent outgoing light ``L_out = L̄ · A`` where ``L̄ = E / π`` is the cosine-weighted
+mean incoming radiance over the texel's hemisphere (shading normal) and ``A`` the texel's
+hemispherical albedo approximated from the fitted UsdPreviewSurface: diffuse ``diffuseColor · (1 −
+F0)`` plus the view-averaged highlight ``F0 + (1 − F0) / 21`` (Schlick averaged over a uniform
+hemisphere of light, roughness loss ignored) plus the clearcoat's ``clearcoat · F0(ior)``; metallic
+texels use ``F0 = diffuseColor`` and no diffuse.  ``E`` per texel, ``spp`` samples:
+
+* direct light: one sample of every light per sample (``light.sample``, shadow rays through
+  cut-outs with the integrator's transmittance), ``E_dir = Σ L cosθ / pdf`` (delta lights ``L cosθ``);
+* indirect light: a cosine-distributed ray per sample traced by
+  :class:`usdsmits.trace.integrator.Integrator` through a *texel camera* (ray origin = texel
+  position offset along the geometric normal by the integrator's epsilon); the radiance of rays
+  that hit a surface is kept (emission and everything reflected there, with global illumination),
+  rays that miss every surface (they saw a light or the sky, which the direct part already
+  counts) add nothing; ``E_ind / π`` = the mean.
+
+Random numbers are hashes of the texel's global index and the sample (the integrator's own
+seeding with pixel = ``texel * spp + sample``), so results do not depend on tiling.
+
+Ambient occlusion
+-----------------
+The fraction of ``spp`` cosine-distributed rays from the texel (same origin offset) that hit
+nothing within ``AO_DISTANCE x`` the diagonal of the scene bounds (:data:`AO_DISTANCE` = 0.1).
+Directions (here and for the indirect lighting rays) that fall below the texel's geometric
+surface are mirrored above it, so a coarse facet's own neighbours do not occlude its smooth
+shading normal's lobe.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from usdsmits.errors import SmitsError
+
+__all__ = ["SUPERSAMPLE", "AO_DISTANCE", "PRODUCTS", "MaterialSource", "material_sources", "material_products",
+           "lighting_product", "ao_product", "fold_variance", "fitted_albedo"]
+
+SUPERSAMPLE = 2          # sub-texel grid (per axis) for the normal-map variance
+AO_DISTANCE = 0.1        # AO ray length, as a fraction of the scene bounds diagonal
+PRODUCTS = ("material", "lighting", "ao")
+EVAL_BLOCK = 32768       # texels evaluated at once (memory bound; results are pointwise)
+
+
+# ---------------------------------------------------------------------------------------------- hashing
+
+_M1 = np.uint64(0xBF58476D1CE4E5B9)
+_M2 = np.uint64(0x94D049BB133111EB)
+_GOLD = np.uint64(0x9E3779B97F4A7C15)
+
+
+def _mix(x):
+    x = (x ^ (x >> np.uint64(30))) * _M1
+    x = (x ^ (x >> np.uint64(27))) * _M2
+    return x ^ (x >> np.uint64(31))
+
+
+def hash_uniform(index, stream: int, dims: int) -> np.ndarray:
+    """``(N, dims)`` uniforms in [0, 1) from uint64 ``index`` (texel * spp + sample) and ``stream``."""
+    idx = np.asarray(index, np.uint64)
+    base = _mix(idx ^ _mix(np.full(idx.shape, np.uint64(0x5EED0000 + stream))))
+    out = np.empty(idx.shape + (dims,), np.float64)
+    with np.errstate(over="ignore"):
+        for j in range(dims):
+            x = _mix(base + np.uint64(j + 1) * _GOLD)
+            out[..., j] = (x >> np.uint64(11)).astype(np.float64) * (1.0 / 9007199254740992.0)
+    return out
+
+
+def _frame(n, t):
+    n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
+    t = t - n * np.sum(t * n, axis=1, keepdims=True)
+    tl = np.linalg.norm(t, axis=1, keepdims=True)
+    alt = np.where(np.abs(n[:, :1]) < 0.9, np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]]))
+    alt = alt - n * np.sum(alt * n, axis=1, keepdims=True)
+    t = np.where(tl > 1e-8, t / np.maximum(tl, 1e-30), alt / np.linalg.norm(alt, axis=1, keepdims=True))
+    b = np.cross(n, t)
+    return n, t, b
+
+
+def _above(d, ng):
+    """Directions below the geometric surface mirrored above it (a coarse tessellation's shading
+    normals would otherwise send rays into the neighbouring facets)."""
+    c = np.sum(d * ng, axis=1, keepdims=True)
+    return np.where(c < 0, d - 2.0 * c * ng, d)
+
+
+def cosine_directions(n, t, u):
+    """World directions cosine-distributed about ``n`` from uniforms ``u`` (N, 2)."""
+    n, t, b = _frame(np.asarray(n, np.float64), np.asarray(t, np.float64))
+    r = np.sqrt(u[:, 0])
+    phi = 2.0 * math.pi * u[:, 1]
+    z = np.sqrt(np.maximum(1.0 - u[:, 0], 0.0))
+    d = (r * np.cos(phi))[:, None] * t + (r * np.sin(phi))[:, None] * b + z[:, None] * n
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+# ---------------------------------------------------------------------------------------------- materials
+
+class MaterialSource:
+    """One material as the bake evaluates it: a Smits MaterialGraph (or a constant default)."""
+
+    def __init__(self, name, graph=None, stack=None, note=""):
+        self.name = name
+        self.graph = graph
+        self.stack = stack
+        self.note = note
+        self.varnames = set()
+        self.normal_mapped = False
+        self.mapped_layers = []
+        if graph is not None:
+            from usdsmits.conversion import _graph_textures
+            from usdsmits.usd.material import Connection
+
+            _files, self.varnames = _graph_textures(graph)
+            self.mapped_layers = [isinstance(rec.inputs.get("normal"), Connection) for rec in graph.layers]
+            self.normal_mapped = any(self.mapped_layers)
+
+    def evaluate(self, st, fx, fy, position):
+        from usdsmits.patterns import ShadingPoints
+
+        if self.graph is None:
+            return None
+        n = len(st)
+        dx = np.zeros((n, 2))
+        dx[:, 0] = fx
+        dy = np.zeros((n, 2))
+        dy[:, 1] = fy
+        pts = ShadingPoints(st=st, dst_dx=dx, dst_dy=dy, position=position,
+                            primvars={v: st for v in self.varnames if v and v != "st"})
+        return self.graph.evaluate(pts)
+
+
+def material_sources(scene, stage):
+    """One :class:`MaterialSource` per ``scene.materials`` entry plus the default (last)."""
+    from usdsmits.model.layering import Layer, Stack
+    from usdsmits.model.params import SmitsParams
+    from usdsmits.trace.integrator import DEFAULT_MATERIAL
+    from usdsmits.usd.material import read_material
+
+    try:
+        from usdsmits.converters import smits_graph_from_material as convert
+    except ImportError:  # pragma: no cover
+        convert = None
+    default_stack = Stack([Layer(SmitsParams(**DEFAULT_MATERIAL))])
+    out = []
+    for name in scene.materials:
+        prim = stage.GetPrimAtPath(name)
+        graph = None
+        if prim and prim.GetAttribute("outputs:smits:surface") and \
+                prim.GetAttribute("outputs:smits:surface").HasAuthoredConnections():
+            graph = read_material(prim)
+        elif prim and convert is not None:
+            graph = convert(prim)
+        if graph is None:
+            out.append(MaterialSource(name, stack=default_stack,
+                                      note="no Smits network and no convertible network: default gray"))
+        else:
+            out.append(MaterialSource(name, graph=graph))
+    out.append(MaterialSource("<unbound>", stack=default_stack))
+    return out
+
+
+_RHO_TABLE = np.linspace(0.0, 1.0, 1001)
+
+
+def _inv_p(rho):
+    from usdsmits.model import constants as K
+
+    return 1.0 / K.cone_to_exponent(K.specular_cone_degrees(rho))
+
+
+def fold_variance(roughness, sigma2):
+    """Roughness widened by the normal variance ``sigma2`` (Toksvig, see the module text):
+    ``1/p(ρ') = 1/p(ρ) + 2σ²`` on the broad specular cone's exponent, ``ρ' ≥ ρ``, at most 1."""
+    rho = np.asarray(roughness, np.float64)
+    s2 = np.asarray(sigma2, np.float64)
+    table = _inv_p(_RHO_TABLE)
+    target = _inv_p(np.clip(rho, 0.0, 1.0)) + 2.0 * np.maximum(s2, 0.0)
+    out = np.interp(target, table, _RHO_TABLE)
+    return np.clip(np.maximum(out, rho), 0.0, 1.0)
+
+
+def _layer_normals(layer, n):
+    v = layer.normal
+    if v is None:
+        return np.tile([0.0, 0.0, 1.0], (n, 1))
+    return np.broadcast_to(np.asarray(v, np.float64), (n, 3)).astype(np.float64)
+
+
+def _bcast(layer_value, n, tail=()):
+    a = np.asarray(layer_value, np.float64)
+    return np.ascontiguousarray(np.broadcast_to(a, (n,) + tail) if a.shape != (n,) + tail else a)
+
+
+def _material_block(src: MaterialSource, st, position, width, height, supersample):
+    """(flattened stack, tangent-space normal (N, 3), sigma² of the top normal-mapped layer)."""
+    from usdsmits.model.layering import Layer, Stack
+
+    n = len(st)
+    if src.graph is None:
+        stack = src.stack
+        return stack, np.tile([0.0, 0.0, 1.0], (n, 1)), np.zeros(n)
+    fx, fy = 1.0 / width, 1.0 / height
+    stack = src.evaluate(st, fx, fy, position)
+    L = len(stack.layers)
+    sigma2 = [np.zeros(n) for _ in range(L)]
+    means = [_layer_normals(layer, n) for layer in stack.layers]
+    mapped = list(src.mapped_layers)
+    if src.normal_mapped and supersample > 1 and any(mapped):
+        acc = [np.zeros((n, 3)) for _ in range(L)]
+        k = supersample
+        for i in range(k):
+            for j in range(k):
+                off = np.array([((i + 0.5) / k - 0.5) * fx, ((j + 0.5) / k - 0.5) * fy])
+                sub = src.evaluate(st + off, fx / k, fy / k, position)
+                for q, layer in enumerate(sub.layers):
+                    v = _layer_normals(layer, n)
+                    acc[q] += v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-30)
+        for q in range(L):
+            if not mapped[q]:
+                continue
+            mean = acc[q] / (k * k)
+            ln = np.clip(np.linalg.norm(mean, axis=1), 1e-4, 1.0)
+            sigma2[q] = (1.0 - ln) / ln
+            means[q] = mean / ln[:, None]
+    top = None
+    for q in range(L):
+        if mapped[q]:
+            top = q
+    normal = means[top] if top is not None else np.tile([0.0, 0.0, 1.0], (n, 1))
+    normal = normal / np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-30)
+    layers = []
+    for q, layer in enumerate(stack.layers):
+        params = layer.params
+        if np.any(sigma2[q] > 0):
+            rough = _bcast(params.roughness, n)
+            params = params.replace(roughness=fold_variance(rough, sigma2[q]))
+        layers.append(Layer(params, presence=layer.presence, mode=layer.mode, tangent=layer.tangent))
+    flat = Stack(layers, emissive_color=stack.emissive_color, opacity=stack.opacity,
+                 opacity_threshold=stack.opacity_threshold)
+    return flat, normal, sigma2[top] if top is not None else np.zeros(n)
+
+
+def _fields(params, n, prefix, out, strings):
+    import dataclasses
+
+    for f in dataclasses.fields(params):
+        if not f.init:
+            continue
+        v = getattr(params, f.name)
+        if isinstance(v, str):
+            strings[f"{prefix}.{f.name}"] = v
+            continue
+        a = np.asarray(v)
+        if a.dtype == bool:
+            a = a.astype(np.float64)
+        a = a.astype(np.float64)
+        if a.ndim == 0:
+            a = np.full(n, float(a))
+        elif a.ndim == 1 and a.shape[0] != n:      # a (3,) color
+            a = np.tile(a, (n, 1))
+        out[f"{prefix}.{f.name}"] = np.ascontiguousarray(a)
+
+
+def material_products(sources, material_index, st, position, width, height, supersample=SUPERSAMPLE):
+    """Per-texel fitted outputs of a run of texels of one mesh (all arrays over the N texels).
+
+    Returns ``(arrays, strings)``: ``arrays`` keys ``preview.<field>``, ``openpbr.<field>``,
+    ``smits.<SmitsParams field>``, ``smits_surface.emissive_color|opacity``, ``normal`` (tangent
+    space, unit), ``sigma2``; ``strings`` the token fields (``preview.opacity_mode``).
+    """
+    from usdsmits.converters import fit
+
+    n = len(st)
+    arrays: dict[str, np.ndarray] = {}
+    strings: dict[str, str] = {}
+    mats = np.where(material_index < 0, len(sources) - 1, material_index)
+    for mi in np.unique(mats):
+        sel_all = np.flatnonzero(mats == mi)
+        for b0 in range(0, len(sel_all), EVAL_BLOCK):
+            sel = sel_all[b0:b0 + EVAL_BLOCK]
+            stack, normal, sigma2 = _material_block(sources[mi], st[sel], position[sel], width, height, supersample)
+            m = len(sel)
+            prev, _ = fit.smits_to_preview(stack, exact=False)
+            opbr, _ = fit.smits_to_openpbr(stack)
+            smits, _ = fit.openpbr_to_smits(opbr)
+            part: dict[str, np.ndarray] = {}
+            sparts: dict[str, str] = {}
+            _fields(prev, m, "preview", part, sparts)
+            _fields(opbr, m, "openpbr", part, sparts)
+            _fields(smits.layers[0].params, m, "smits", part, sparts)
+            part["smits_surface.emissive_color"] = _bcast(smits.emissive_color, m, (3,))
+            part["smits_surface.opacity"] = _bcast(smits.opacity, m)
+            part["normal"] = normal
+            part["sigma2"] = sigma2
+            for k, v in part.items():
+                if k not in arrays:
+                    arrays[k] = np.zeros((n,) + v.shape[1:], np.float64)
+                arrays[k][sel] = v
+            for k, v in sparts.items():
+                if k == "preview.opacity_mode" and strings.get(k) == "presence":
+                    continue
+                strings[k] = v
+    return arrays, strings
+
+
+def fitted_albedo(arrays, sl=slice(None)):
+    """Hemispherical albedo (N, 3) from the fitted UsdPreviewSurface arrays (see the module text)."""
+    dc = arrays["preview.diffuse_color"][sl]
+    spec = arrays["preview.specular_color"][sl]
+    metal = arrays["preview.metallic"][sl][:, None]
+    wf = arrays["preview.use_specular_workflow"][sl][:, None] > 0.5
+    f0_metal = dc * metal + 0.04 * (1 - metal)
+    f0 = np.where(wf, spec, f0_metal)
+    diffuse = np.where(wf, dc * (1 - f0), dc * (1 - metal) * (1 - f0))
+    hl = f0 + (1 - f0) / 21.0
+    ior = arrays["preview.ior"][sl]
+    cf0 = ((ior - 1) / (ior + 1)) ** 2
+    cc = arrays["preview.clearcoat"][sl] * cf0
+    return np.clip(diffuse + hl + cc[:, None], 0.0, None)
+
+
+# ---------------------------------------------------------------------------------------------- tracing
+
+class TexelCamera:
+    """A camera whose pixel ``texel * spp + sample`` is a cosine-distributed ray from a texel.
+
+    ``rays(px, py, W, H)``: ``floor(px)`` is the global pixel, ``px - floor(px)`` and ``py`` (the
+    integrator's jitter, row 0) the two uniforms of the direction."""
+
+    path = "<texel camera>"
+
+    def __init__(self, first_texel, spp, origins, normals, tangents):
+        self.first = int(first_texel)
+        self.spp = int(spp)
+        self.origins = np.asarray(origins, np.float64)
+        self.normals = np.asarray(normals, np.float64)
+        self.tangents = np.asarray(tangents, np.float64)
+        self.position = np.zeros(3)
+        self.ng = None
+        self.forward = np.array([0.0, 0.0, -1.0])
+
+    def rays(self, px, py, width, height):
+        px = np.asarray(px, np.float64)
+        pix = np.floor(px)
+        u = np.stack([px - pix, np.asarray(py, np.float64) - np.floor(py)], axis=1)
+        texel = pix.astype(np.int64) // self.spp - self.first
+        d = cosine_directions(self.normals[texel], self.tangents[texel], u)
+        if self.ng is not None:
+            d = _above(d, self.ng[texel])
+        return (np.ascontiguousarray(self.origins[texel], np.float32), np.ascontiguousarray(d, np.float32))
+
+
+class Tracer:
+    """The scene's Integrator (materials, lights) and BVH, built once per process."""
+
+    def __init__(self, scene, stage, lights, spp, max_depth=5, threads=1, seed=0):
+        from usdsmits.trace.bvh import Bvh
+        from usdsmits.trace.integrator import Integrator, RenderSettings, material_shaders
+
+        self.scene = scene
+        self.lights = list(lights)
+        self.spp = int(spp)
+        self.threads = max(1, int(threads))
+        self.shaders = None
+        self._Integrator, self._RenderSettings, self._material_shaders = Integrator, RenderSettings, material_shaders
+        self.stage = stage
+        self.max_depth = int(max_depth)
+        self.seed = int(seed)
+        self._integ = None
+        self.bvh = Bvh(scene)
+        b = np.asarray(scene.bounds, np.float64)
+        self.diagonal = float(np.linalg.norm(b[1] - b[0]))
+        self.ng = scene.geometric_normals().astype(np.float64)
+        scale = max(self.diagonal, float(np.max(np.abs(b))), 1e-6)
+        self.eps = 2e-5 * scale
+
+    def integrator(self, camera, n_pixels):
+        if self.shaders is None:
+            import warnings
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                self.shaders = self._material_shaders(self.scene, self.stage, warn=False)
+        settings = self._RenderSettings(width=max(1, int(n_pixels)), height=1, spp=1, max_depth=self.max_depth,
+                                        seed=self.seed, threads=self.threads)
+        return self._Integrator(self.scene, self.lights, self.shaders, camera, settings)
+
+    def side_normals(self, normal, triangle):
+        """Geometric normals turned to the shading normal's side."""
+        ng = self.ng[triangle]
+        side = np.sign(np.sum(ng * normal, axis=1, keepdims=True))
+        return ng * np.where(side == 0, 1.0, side)
+
+    def origins(self, position, normal, triangle):
+        ng = self.ng[triangle]
+        side = np.sign(np.sum(ng * normal, axis=1, keepdims=True))
+        side = np.where(side == 0, 1.0, side)
+        return position.astype(np.float64) + ng * side * self.eps
+
+
+def lighting_product(tracer: Tracer, first_texel, position, normal, tangent, triangle, albedo, progress=None):
+    """Per-texel view-independent outgoing radiance (N, 3) and the mean incoming radiance (N, 3)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from usdsmits.trace.integrator import _Counters
+
+    n = len(position)
+    spp = tracer.spp
+    if n == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    nrm = normal.astype(np.float64)
+    nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-30)
+    org = tracer.origins(position, nrm, triangle)
+    cam = TexelCamera(first_texel, spp, org, nrm, tangent)
+    cam.ng = tracer.side_normals(nrm, triangle)
+    total_pixels = (first_texel + n) * spp
+    integ = tracer.integrator(cam, total_pixels)
+    texel_ids = (first_texel + np.arange(n)).astype(np.uint64)
+    # -- direct light: every light, one sample each per spp
+    direct = np.zeros((n, 3))
+    c = _Counters()
+    for s in range(spp):
+        pid = texel_ids * np.uint64(spp) + np.uint64(s)
+        for k, lt in enumerate(tracer.lights):
+            u = hash_uniform(pid, 100 + k, 2)
+            wi, le, dist, pdf = lt.sample(org, u)
+            cos = np.sum(wi * nrm, axis=1)
+            w = np.where(np.isinf(pdf), 1.0, 1.0 / np.where((pdf > 0) & np.isfinite(pdf), pdf, 1.0))
+            w = np.where((pdf > 0) & (cos > 0), w, 0.0)
+            contrib = le * (cos * w)[:, None]
+            live = np.flatnonzero(np.any(contrib > 0, axis=1))
+            if live.size == 0:
+                continue
+            tmax = np.where(np.isfinite(dist[live]), dist[live] * (1.0 - 1e-4) - tracer.eps, 1e30)
+            vis = integ._transmittance(np.ascontiguousarray(org[live], np.float32),
+                                       np.ascontiguousarray(wi[live], np.float32), tmax, c)
+            direct[live] += contrib[live] * vis[:, None]
+    direct /= spp
+    # -- indirect: the integrator through the texel camera, in batches of whole texels
+    per = max(1, (1 << 15) // spp)
+    batches = [(a, min(n, a + per)) for a in range(0, n, per)]
+    indirect = np.zeros((n, 3))
+
+    def work(rng):
+        import numba
+        numba.set_num_threads(1)
+        a, b = rng
+        values, _c = integ.trace_batch((first_texel + a) * spp, (first_texel + b) * spp)
+        beauty = values["beauty"].reshape(b - a, spp, 3)
+        hit = np.isfinite(values["depth"]).reshape(b - a, spp)
+        indirect[a:b] = np.where(hit[..., None], beauty, 0.0).sum(axis=1) / spp
+        if progress is not None:
+            progress(b - a)
+
+    if tracer.threads > 1 and len(batches) > 1:
+        with ThreadPoolExecutor(max_workers=tracer.threads) as pool:
+            for fut in [pool.submit(work, bb) for bb in batches]:
+                fut.result()
+    else:
+        for bb in batches:
+            work(bb)
+    mean_radiance = direct / math.pi + indirect
+    return mean_radiance * albedo, mean_radiance
+
+
+def ao_product(tracer: Tracer, first_texel, position, normal, tangent, triangle):
+    """Per-texel ambient occlusion (N,): unoccluded share of cosine rays within AO_DISTANCE x diagonal."""
+    n = len(position)
+    spp = tracer.spp
+    if n == 0:
+        return np.zeros(0)
+    nrm = normal.astype(np.float64)
+    org = tracer.origins(position, nrm, triangle)
+    dist = AO_DISTANCE * max(tracer.diagonal, 1e-9)
+    ng = tracer.side_normals(nrm, triangle)
+    texel_ids = (first_texel + np.arange(n)).astype(np.uint64)
+    free = np.zeros(n)
+    for s in range(spp):
+        pid = texel_ids * np.uint64(spp) + np.uint64(s)
+        d = _above(cosine_directions(nrm, tangent, hash_uniform(pid, 7, 2)), ng)
+        free += ~tracer.bvh.occluded(org, d, dist)
+    return free / spp
+
+
+def check_products(products):
+    bad = [p for p in products if p not in PRODUCTS]
+    if bad or not products:
+        raise SmitsError(f"--products: expected a comma-separated list of {', '.join(PRODUCTS)}, "
+                         f"got {','.join(products) or 'nothing'}")
+    return tuple(p for p in PRODUCTS if p in products)
