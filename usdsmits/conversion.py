@@ -505,25 +505,17 @@ def _fit_target(target: str, mtlx_model: str, stack, exact=True):
 
 
 def _split_params(params, name, key_prefix, res, baker, color_fields):
-    """Constants (dict field → value) and textures (field → (path, channels)) of per-texel params."""
-    import dataclasses
-
+    """Constants (dict field → value) and baked textures (field → EXR path) of per-texel params."""
     consts, textures = {}, {}
-    for f in dataclasses.fields(params):
-        if not f.init:
-            continue
-        v = getattr(params, f.name)
-        if isinstance(v, str):
-            consts[f.name] = v
-            continue
-        arr = np.asarray(v, dtype=np.float64)
-        is_color = f.name in color_fields
-        per_point = res and ((arr.ndim == 2) or (arr.ndim == 1 and not is_color and arr.shape[0] > 1))
-        if not per_point or _is_constant(arr):
-            flat = arr.reshape(-1, 3)[0] if is_color else arr.ravel()[:1]
-            consts[f.name] = tuple(float(x) for x in flat) if is_color else float(flat[0])
-            continue
-        textures[f.name] = baker.write(name, f"{key_prefix}_{f.name}", arr, res)
+    for field_name, v in _fields(params):
+        is_color = field_name in color_fields
+        arr = None if isinstance(v, str) else np.asarray(v, dtype=np.float64)
+        per_point = bool(res) and arr is not None and (
+            arr.ndim == 2 or (arr.ndim == 1 and not is_color and arr.shape[0] > 1))
+        if per_point and not _is_constant(arr):
+            textures[field_name] = baker.write(name, f"{key_prefix}_{field_name}", arr, res)
+        else:
+            consts[field_name] = _point(v, 0, is_color)
     return consts, textures
 
 
@@ -961,25 +953,27 @@ def _group_stack(graphs):
 
 def _row(params, i, color_fields):
     """Point ``i`` of N-point target params as constants (colors as tuples)."""
+    return {name: _point(v, i, name in color_fields) for name, v in _fields(params)}
+
+
+def _fields(params):
+    """(name, value) of the init fields of a params dataclass."""
     import dataclasses
 
-    out = {}
-    for f in dataclasses.fields(params):
-        if not f.init:
-            continue
-        v = getattr(params, f.name)
-        if isinstance(v, str):
-            out[f.name] = v
-            continue
-        arr = np.asarray(v)
-        if f.name in color_fields:
-            rows = arr.reshape(-1, 3)
-            out[f.name] = tuple(float(x) for x in rows[i if rows.shape[0] > 1 else 0])
-        else:
-            flat = arr.ravel()
-            x = flat[i if flat.size > 1 else 0]
-            out[f.name] = bool(x) if arr.dtype == bool else float(x)
-    return out
+    return [(f.name, getattr(params, f.name)) for f in dataclasses.fields(params) if f.init]
+
+
+def _point(v, i, is_color):
+    """Point ``i`` of a field value (broadcast: a single value serves every point) as a constant."""
+    if isinstance(v, str):
+        return v
+    arr = np.asarray(v)
+    if is_color:
+        rows = arr.reshape(-1, 3)
+        return tuple(float(x) for x in rows[i if rows.shape[0] > 1 else 0])
+    flat = arr.ravel()
+    x = flat[i if flat.size > 1 else 0]
+    return bool(x) if arr.dtype == bool else float(x)
 
 
 def _dropped_rows(fit, target, mtlx_model, stack, n, union, exact):
