@@ -18,7 +18,7 @@ from pxr import Sdf, Usd, UsdShade  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 EXAMPLES = os.path.join(os.path.dirname(HERE), "examples", "materials")
-CORPUS = os.path.join(os.path.dirname(os.path.dirname(HERE)), "shared", "corpus", "usd-wg-assets")
+from corpus_path import CORPUS  # noqa: E402
 CAR_KIT = os.path.join(CORPUS, "full_assets", "Vehicles", "USD_Mini_Car_Kit")
 MTLX_TEST = os.path.join(CORPUS, "test_assets", "MaterialXTest")
 needs_corpus = pytest.mark.skipif(not os.path.isdir(CORPUS), reason="../shared/corpus is not present")

@@ -21,7 +21,8 @@ from converters.standard_surface import StandardSurfaceParams  # noqa: E402
 from usdsmits.errors import SmitsError  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-CORPUS = os.path.join(os.path.dirname(ROOT), "shared", "corpus", "usd-wg-assets", "test_assets")
+from corpus_path import CORPUS as _CORPUS  # noqa: E402
+CORPUS = os.path.join(_CORPUS, "test_assets")
 if not os.path.isdir(CORPUS):
     CORPUS = "/work/shared/corpus/usd-wg-assets/test_assets"
 MXTEST = os.path.join(CORPUS, "MaterialXTest")

@@ -19,7 +19,8 @@ with warnings.catch_warnings():
     warnings.simplefilter("ignore")
     import colour
 
-ASSETS = "/work/shared/corpus/usd-wg-assets/test_assets"
+from corpus_path import CORPUS  # noqa: E402
+ASSETS = os.path.join(CORPUS, "test_assets")
 TTT = os.path.join(ASSETS, "TextureTransformTest")
 NTBS = os.path.join(ASSETS, "NormalsTextureBiasAndScale")
 needs_assets = pytest.mark.skipif(not os.path.isdir(TTT) or not os.path.isdir(NTBS),

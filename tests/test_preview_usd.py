@@ -21,7 +21,7 @@ import pytest
 from usdsmits.errors import SmitsError
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-CORPUS = "/work/shared/corpus/usd-wg-assets"
+from corpus_path import CORPUS  # noqa: E402
 CAR_KIT = os.path.join(CORPUS, "full_assets", "Vehicles", "USD_Mini_Car_Kit")
 TRANSFORM_TEST = os.path.join(CORPUS, "test_assets", "TextureTransformTest", "TextureTransformTest.usd")
 NORMALS_DIR = os.path.join(CORPUS, "test_assets", "NormalsTextureBiasAndScale")

@@ -29,7 +29,8 @@ from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 COPPER = os.path.join(ROOT, "examples", "materials", "copper.usda")
-CORPUS = "/work/shared/corpus/usd-wg-assets/test_assets/MaterialXTest/basic.usda"
+from corpus_path import CORPUS as _CORPUS  # noqa: E402
+CORPUS = os.path.join(_CORPUS, "test_assets", "MaterialXTest", "basic.usda")
 
 
 def _shader(**params):

@@ -13,7 +13,8 @@ from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, Vt  # noqa: E402
 from usdsmits.errors import SmitsError  # noqa: E402
 from usdsmits.trace import SceneWarning, load_mesh_file, load_usd_scene  # noqa: E402
 
-CORPUS = Path("/work/shared/corpus/usd-wg-assets")
+from corpus_path import CORPUS as _CORPUS  # noqa: E402
+CORPUS = Path(_CORPUS)
 CAR = CORPUS / "full_assets/Vehicles/USD_Mini_Car_Kit/assets/vehicles/tractor/asset/tractorFullAsset.usda"
 
 
