@@ -12,12 +12,17 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet -e '.[test]'
 	touch $(STAMP)
 
+HERO := examples/hero/painted_metal_ball.usda
+
+# the contact sheets, then the hero: bake its standin, convert it, render full vs standin (out/demo_summary.json)
 demo: $(STAMP)
 	$(VENV)/bin/usdsmits demo -o out
-	$(VENV)/bin/usdsmits convert examples/materials/painted_metal.usda -o out/painted_metal_converted.usda \
-		--report out/painted_metal_conversion.json
-	$(VENV)/bin/usdsmits bake out/scenes/painted_metal.usda --prim /ShaderBall/Ball -o out/standin --resolution 256 \
-		--products material,ao
+	$(VENV)/bin/usdsmits bake $(HERO) --prim /ShaderBall/Ball -o out/standin --resolution 512 --products material \
+		--quiet --json > out/standin_bake.json
+	$(VENV)/bin/usdsmits convert $(HERO) -o out/hero_converted.usda --report out/hero_conversion.json
+	$(PY) examples/hero/side_by_side.py $(HERO) out/standin -o out/standin_side_by_side.png \
+		--summary out/demo_summary.json --step demo=out/summary.json --step bake=out/standin_bake.json \
+		--step convert=out/hero_conversion.json
 
 test: $(STAMP)
 	$(PY) -m pytest -q tests

@@ -3,7 +3,8 @@
 A bake of the prim ``--prim`` (default: the stage's defaultPrim) of ``INPUT`` into ``OUTDIR``:
 
 1. **Texels.**  Every mesh under the prim is rasterized in UV space (:func:`usdsmits.bake.rasterize`,
-   per UDIM tile, ``--resolution`` texels per tile side).  Texels are numbered in a fixed order:
+   per UDIM tile, ``--resolution`` texels per tile side, 1 to :data:`MAX_RESOLUTION` = 16384).
+   Texels are numbered in a fixed order:
    mesh (scene order), UDIM tile (ascending), row-major within the tile; ``T`` texels in all.
    A mesh without UVs is an error naming it unless ``auto_uv`` (xatlas; triangle meshes only, the
    new st is authored on the standin).
@@ -77,10 +78,13 @@ import numpy as np
 from usdsmits.bake.products import AO_DISTANCE, SUPERSAMPLE, check_products
 from usdsmits.errors import SmitsError
 
-__all__ = ["BakeSettings", "BakeReport", "bake", "merge", "standin_path", "TILE_TEXELS"]
+__all__ = ["BakeSettings", "BakeReport", "bake", "merge", "standin_path", "TILE_TEXELS", "MAX_RESOLUTION"]
 
 #: Texels per work tile of a full bake (the resume granularity).
 TILE_TEXELS = 65536
+#: Largest ``--resolution`` (texels per UDIM tile side): 16384² texels of float64 products per tile
+#: already need tens of GB while assembling.
+MAX_RESOLUTION = 16384
 WORK = ".work"
 
 
@@ -101,8 +105,8 @@ class BakeSettings:
             v = getattr(self, name)
             if int(v) != v or v < 1:
                 raise SmitsError(f"--{name.replace('_', '-')}: must be a positive integer, got {v!r}")
-        if self.resolution > 16384:
-            raise SmitsError(f"--resolution: at most 16384, got {self.resolution}")
+        if self.resolution > MAX_RESOLUTION:
+            raise SmitsError(f"--resolution: at most {MAX_RESOLUTION}, got {self.resolution}")
         return self
 
     def as_dict(self, prim: str, lights_digest: str) -> dict:
@@ -230,6 +234,10 @@ class _Job:
             if not m.has_uv and not settings.auto_uv:
                 raise SmitsError(f"{source}: {m.path}: mesh has no texture coordinates (primvars:st) to bake "
                                  f"into; author UVs or use --auto-uv")
+            bad = _non_finite_normals(self.stage.GetPrimAtPath(m.path))
+            if bad:
+                raise SmitsError(f"{source}: {m.path}: {bad} authored normals are NaN or infinite; fix them (or "
+                                 f"remove the normals to bake with face normals)")
         # rasters
         self.rasters = []
         res = int(settings.resolution)
@@ -243,6 +251,10 @@ class _Job:
         self.offsets = np.concatenate([[0], np.cumsum(self.counts)]).astype(np.int64)
         self.total = int(self.offsets[-1])
         if self.total == 0:
+            rep = [r.report for r in self.rasters]
+            if all(x.degenerate_uv == x.triangles for x in rep):
+                raise SmitsError(f"{source}: {self.prim_path}: every triangle has zero UV area (degenerate st: "
+                                 f"all corners at one point or on one line); nothing to bake into")
             raise SmitsError(f"{source}: {self.prim_path}: the meshes cover no texel at resolution {res}")
         names, used = [], set()
         for i in self.mesh_ids:
@@ -374,6 +386,36 @@ class _Job:
                 (self.material_digest, self.geometry_digest, self.settings_json, self.version):
             return False
         return all(os.path.exists(p) for p in _layer_assets(layer, os.path.dirname(out)))
+
+
+def _non_finite_normals(prim) -> int:
+    """How many authored normals (``primvars:normals``, else ``normals``) of the mesh ``prim`` are not
+    finite (the scene loader would ignore them with a warning; a bake refuses them)."""
+    from pxr import UsdGeom
+
+    mesh = UsdGeom.Mesh(prim)
+    if not mesh:
+        return 0
+    pv = UsdGeom.PrimvarsAPI(prim).GetPrimvar("normals")
+    vals = pv.Get() if pv and pv.HasValue() else mesh.GetNormalsAttr().Get()
+    if vals is None or len(vals) == 0:
+        return 0
+    a = np.asarray(vals, np.float64).reshape(-1, 3)
+    return int(np.count_nonzero(~np.isfinite(a).all(axis=1)))
+
+
+def _check_writable(outdir):
+    """One-line error when ``outdir`` cannot be created or written (before any work is done)."""
+    probe = outdir
+    while not os.path.exists(probe):
+        parent = os.path.dirname(probe)
+        if parent == probe:
+            break
+        probe = parent
+    if not os.path.isdir(probe):
+        raise SmitsError(f"{outdir}: cannot create the output folder ({probe} is not a folder)")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise SmitsError(f"{outdir}: output folder not writable ({probe}: permission denied)")
 
 
 def _layer_assets(layer, folder):
@@ -514,6 +556,7 @@ def bake(source, outdir, *, prim=None, settings: BakeSettings | None = None, til
     outdir = os.path.abspath(os.fspath(outdir))
     if os.path.exists(outdir) and not os.path.isdir(outdir):
         raise SmitsError(f"{outdir}: -o must be a folder")
+    _check_writable(outdir)
     if tile is not None:
         k, n = (int(x) for x in tile)
         if not (n >= 1 and 0 <= k < n):
@@ -527,7 +570,10 @@ def bake(source, outdir, *, prim=None, settings: BakeSettings | None = None, til
         return BakeReport("skipped", job.output, job.digest, job.total, notes=["up to date (SmitsStandinAPI digests "
                                                                                 "match)"],
                           seconds=round(time.time() - t0, 3))
-    os.makedirs(outdir, exist_ok=True)
+    try:
+        os.makedirs(outdir, exist_ok=True)
+    except OSError as exc:
+        raise SmitsError(f"{outdir}: cannot create the output folder ({exc.strerror or exc})") from None
     if force and tile is None and os.path.isdir(job.workdir):
         shutil.rmtree(job.workdir)
     _write_manifest(job)

@@ -78,7 +78,7 @@ def add_parsers(sub):
     b.add_argument("-o", "--output", help="output folder")
     b.add_argument("--merge", metavar="OUTDIR", help="assemble the --tile shares baked into OUTDIR")
     b.add_argument("--prim", help="prim to bake (default: the defaultPrim)")
-    b.add_argument("--resolution", type=int, default=512, help="texels per UDIM tile side (default 512)")
+    b.add_argument("--resolution", type=int, default=512, help="texels per UDIM tile side, 1..16384 (default 512)")
     b.add_argument("--products", default="material",
                    help="comma-separated: material, lighting, ao (default material)")
     b.add_argument("--spp", type=int, default=16, help="samples per texel for lighting and ao (default 16)")
