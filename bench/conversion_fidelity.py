@@ -121,6 +121,38 @@ def standard_surface_suite():
     ]
 
 
+SWEEP = (0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
+
+
+def roughness_sweep():
+    """Round trips over roughness (batch figures): UsdPreviewSurface (textbook and Storm) and OpenPBR,
+    a green dielectric and a copper-colored metal."""
+    r = np.asarray(SWEEP)
+    n = len(r)
+    out = []
+    cases = [("preview textbook", "dielectric", PreviewSurfaceParams(diffuse_color=(0.3, 0.5, 0.3), roughness=r), False),
+             ("preview textbook", "metal", PreviewSurfaceParams(diffuse_color=(0.91, 0.6, 0.4), metallic=np.ones(n),
+                                                                roughness=r), False),
+             ("preview Storm", "dielectric", PreviewSurfaceParams(diffuse_color=(0.3, 0.5, 0.3), roughness=r), True),
+             ("preview Storm", "metal", PreviewSurfaceParams(diffuse_color=(0.91, 0.6, 0.4), metallic=np.ones(n),
+                                                             roughness=r), True),
+             ("openpbr", "dielectric", OpenPBRParams(base_color=(0.3, 0.5, 0.3), specular_roughness=r), None),
+             ("openpbr", "metal", OpenPBRParams(base_color=(0.91, 0.6, 0.4), base_metalness=np.ones(n),
+                                                specular_roughness=r), None)]
+    for target, kind, p, exact in cases:
+        if exact is None:
+            back = F.smits_to_openpbr(F.openpbr_to_smits(p)[0])[0]
+            e = F.conversion_errors_batch(p, back)
+            g = np.broadcast_to(back.specular_roughness, (n,))
+        else:
+            back = F.smits_to_preview(F.preview_to_smits(p, exact=exact)[0], exact=exact)[0]
+            e = F.conversion_errors_batch(p, back, exact=exact)
+            g = np.broadcast_to(back.roughness, (n,))
+        out.append(dict(direction=f"{target} round trip", kind=kind, roughness=list(SWEEP),
+                        sphere_rmse=[float(x) for x in e["sphere_rmse"]], roughness_back=[float(x) for x in g]))
+    return out
+
+
 def _summ(vals):
     v = np.asarray(vals, dtype=np.float64)
     return dict(median=float(np.median(v)), worst=float(np.max(v)), mean=float(np.mean(v)))
@@ -137,13 +169,13 @@ def run(n_random=200, seed=7, write=True, render=True):
         "standard_surface": (lambda s: F.smits_to_standard_surface(s)[0], F.copy_to_standard_surface, True),
     }
     rows = []
+    def errs(s, t, render=True, exact=True):
+        return {k: float(v[0]) for k, v in F.conversion_errors_batch(s, t, exact=exact, render=render).items()}
+
     for name, stack in mats:
-        # examples: the accurate per-material figures; random materials: the batch figures
-        accurate = name.startswith("ex:")
-        errs = (F.conversion_errors if accurate else
-                lambda s, t, render=True, exact=True: {k: float(v[0]) for k, v in
-                                                       F.conversion_errors_batch(s, t, exact=exact,
-                                                                                 render=render).items()})
+        # every Smits → target figure is the batch one (conversion_errors_batch; its agreement with
+        # the accurate conversion_errors is tested); the round trips below use the accurate
+        # figures
         for dname, (fitf, copyf, _) in directions.items():
             fitted = fitf(stack)
             copied = copyf(stack)
@@ -151,7 +183,7 @@ def run(n_random=200, seed=7, write=True, render=True):
             ec = errs(stack, copied, render=render)
             row = dict(material=name, direction=f"smits->{dname}", fitted=ef, copy=ec,
                        dropped=_dropped(stack, dname))
-            row["figures"] = "accurate" if accurate else "batch"
+            row["figures"] = "batch"
             if dname == "preview":
                 row["fitted_vs_textbook"] = errs(stack, fitted, render=render, exact=False)
             rows.append(row)
@@ -173,22 +205,26 @@ def run(n_random=200, seed=7, write=True, render=True):
         row = dict(material=name, direction="openpbr->smits->openpbr", roundtrip=e, one_way=e_smits)
         rt.append(row)
         print(json.dumps(row))
+    sweep = roughness_sweep()
+    for row in sweep:
+        print(json.dumps(row))
     mx = []
     from converters.mtlx_translate import materialx_translate_standard_surface_to_preview as mx_translate
 
     for name, ss in standard_surface_suite():
         ours = F.smits_to_preview(F.standard_surface_to_smits(ss)[0])[0]
         theirs = mx_translate(ss)
+        bv = F.BatchValues(ss)  # the source evaluated once for both targets
         row = dict(material=name, direction="standard_surface->preview",
-                   usdsmits=F.conversion_errors(ss, ours, render=render),
-                   materialx=F.conversion_errors(ss, theirs, render=render))
+                   usdsmits={k: float(v[0]) for k, v in F.conversion_errors_batch(bv, ours, render=render).items()},
+                   materialx={k: float(v[0]) for k, v in F.conversion_errors_batch(bv, theirs, render=render).items()})
         mx.append(row)
         print(json.dumps(row))
     elapsed = time.time() - t0
     summary = summarize(rows, rt)
     print(json.dumps(dict(summary=summary, seconds=elapsed)))
     if write:
-        write_doc(summary, rows, rt, n_random, seed, elapsed, mx)
+        write_doc(summary, rows, rt, n_random, seed, elapsed, mx, sweep)
     return summary, rows, rt
 
 
@@ -219,7 +255,7 @@ def summarize(rows, rt):
     return out
 
 
-def write_doc(summary, rows, rt, n_random, seed, elapsed, mx=()):
+def write_doc(summary, rows, rt, n_random, seed, elapsed, mx=(), sweep=()):
     L = ["# Conversion fidelity", "",
          "Generated by `bench/conversion_fidelity.py` (fits: `converters/fit.py`, tables: "
          "`converters/tables/fits.npz`, builder `converters/precompute_fits.py`).", "",
@@ -227,8 +263,8 @@ def write_doc(summary, rows, rt, n_random, seed, elapsed, mx=()):
          f"{n_random} random Smits materials (seed {seed}). Run time {elapsed:.0f} s.", "",
          "Error figures (single shading points, normal +z): **albedo RMSE** of the directional albedo over 8 "
          "Gauss–Legendre view cosines × RGB; **BSDF rel. L1** ∫∫|f_t − f_s| dωi dμo / ∫∫ f_s of the cosine-"
-         "weighted BSDFs on a half-vector grid that resolves mirror lobes; **sphere RMSE**: RMSE of a 64×64 "
-         "orthographic lit-sphere render (sky gradient + soft key light, fixed quadrature around the mirror "
+         "weighted BSDFs on a half-vector grid that resolves mirror lobes; **sphere RMSE**: RMSE of a lit-sphere "
+         "render (64×64 in the accurate figures, 24×24 in the batch ones) — orthographic (sky gradient + soft key light, fixed quadrature around the mirror "
          "direction), relative to the source render's mean. UsdPreviewSurface is evaluated as Storm's shader "
          "(exact) unless noted.", "",
          "## Smits → target: fitted vs value copy", "",
@@ -249,7 +285,18 @@ def write_doc(summary, rows, rt, n_random, seed, elapsed, mx=()):
         L.append(f"| {r['direction']} | {r['material']} | {e['sphere_rmse']:.4f} | {e['bsdf_rel_l1']:.4f} | "
                  f"{e['albedo_rmse']:.4f} |")
     L += ["", "Acceptance (issue): round trips change the lit-sphere render by less than 2 % RMSE (relative to "
-          "the render's mean).", "", "## Examples", "",
+          "the render's mean)."]
+    if sweep:
+        L += ["", "### Roughness sweep", "",
+              "Round trips target → Smits → target over roughness (batch figures, 24×24 sphere): a dielectric "
+              "(color (0.3, 0.5, 0.3)) and a copper-colored metal ((0.91, 0.6, 0.4)). Each cell: sphere RMSE / "
+              "roughness that comes back.", "",
+              "| round trip | kind | " + " | ".join(f"{x:g}" for x in SWEEP) + " |",
+              "|---|---|" + "---|" * len(SWEEP)]
+        for r in sweep:
+            L.append(f"| {r['direction']} | {r['kind']} | " + " | ".join(
+                f"{e:.3f} / {g:.2f}" for e, g in zip(r["sphere_rmse"], r["roughness_back"])) + " |")
+    L += ["", "## Examples", "",
           "| material | direction | fitted L1 | copy L1 | fitted sphere | copy sphere | dropped |", "|---|---|---|---|---|---|---|"]
     for r in rows:
         if r["material"].startswith("ex:"):
@@ -267,7 +314,7 @@ def write_doc(summary, rows, rt, n_random, seed, elapsed, mx=()):
               "Ours: `standard_surface_to_smits` then `smits_to_preview` (Storm-exact fit). MaterialX: "
               "`NG_standard_surface_to_UsdPreviewSurface` folded to values "
               "(`converters/mtlx_translate.py`). Both measured against the Standard Surface source "
-              "(accurate figures, UsdPreviewSurface as Storm's shader).", "",
+              "(batch figures, UsdPreviewSurface as Storm's shader).", "",
               "| material | usdsmits BSDF L1 | MaterialX BSDF L1 | usdsmits sphere | MaterialX sphere | "
               "usdsmits albedo | MaterialX albedo |", "|---|---|---|---|---|---|---|"]
         for r in mx:
@@ -278,9 +325,10 @@ def write_doc(summary, rows, rt, n_random, seed, elapsed, mx=()):
         L += ["", f"usdsmits has the lower BSDF L1 on {wins} of {len(mx)} materials (median "
               f"{np.median([r['usdsmits']['bsdf_rel_l1'] for r in mx]):.3f} vs "
               f"{np.median([r['materialx']['bsdf_rel_l1'] for r in mx]):.3f})."]
-    L += ["", "Figures: the examples use the accurate per-material `conversion_errors`; the random materials "
-          "`conversion_errors_batch` (coarser shared quadrature, see its docstring; agreement is tested in "
-          "tests/test_fit.py)."]
+    L += ["", "Figures: the Smits → target tables (examples and random materials) and the roughness sweep use "
+          "`conversion_errors_batch` (coarser shared quadrature, see its docstring; agreement with the accurate "
+          "figures is tested in tests/test_fit.py), and so does the MaterialX comparison; the round-trip "
+          "table uses the accurate `conversion_errors`."]
     path = os.path.join(ROOT, "docs", "conversion-fidelity.md")
     with open(path, "w") as f:
         f.write("\n".join(L) + "\n")

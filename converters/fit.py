@@ -11,11 +11,15 @@ light directions. Directions: view cosines μo on an 8-node Gauss–Legendre rul
 directions on a half-vector grid around the normal (θh log-spaced from 1e-4 rad to 0.15 rad,
 then uniform to π/2; φh uniform), mapped to ωi = reflect(ωo, h) with dωi = 4(ωo·h) dωh, so
 mirror-sharp lobes (Smits' 0.5° reflection cone) are resolved as well as the diffuse. The fitted
-residual is a relative L2, Σ W (f_target − f_smits)² / (f_smits + 0.1), which behaves like the
-L1 error that is reported.
+residual is the reported figure itself, the relative L1 Σ W |k·f_target − f_smits| / Σ W f_smits,
+with the gain k matching the energy (Σ W k·f_target = Σ W f_smits; capped at 2, 4 for the
+Lambertian table, where the target cannot resolve the lobe or keeps little energy single-scattered).
+A single Smits lobe (a Gaussian in sin θh) fitted by one GGX lobe leaves 0.3–0.4 of relative L1
+whatever the parameters (GGX tails); that floor is in the tables' residuals. (An earlier relative
+L2 weighted by 1/(f_smits + 0.1) let the tails dominate: sharp lobes got 12–26 % of their energy.)
 
 *What is tabulated* (``converters/tables/fits.npz``, built by ``converters/precompute_fits.py``,
-deterministic, ~1 minute on one core):
+deterministic, ~2 minutes on one core):
 
 - ``merge_<family>[i, j, k] = (roughness, gain, residual)``: the best single GGX lobe of the
   target's lobe family for two white Smits highlight lobes of cones ``cones[i] ≤ cones[j]``
@@ -23,6 +27,12 @@ deterministic, ~1 minute on one core):
   (roughness) ≈ Smits. Families: ``storm`` (Storm's previewSurface with its ε's), ``ggx``
   (textbook UsdPreviewSurface), ``mx`` (MaterialX GGX with height-correlated Smith, used by
   OpenPBR and Standard Surface). A single lobe is the ``k = last`` (share 1) slice.
+- ``lambert_<family>[i, k] = (roughness, gain, residual)``: one white Smits lobe of cone
+  ``cones[i]`` holding energy share ``lambert_shares[k]`` plus a white Lambertian (μi/π) holding
+  the rest. A metal target has no diffuse, so a metal-like highlight takes the Smits layer's
+  Lambertian r part along (:func:`_lambert_merge`); it is also how GGX lobes rougher than a 120°
+  Smits cone fits (≈ 0.72) are represented: up to ≈ 0.93 (Lambertian alone) for UsdPreviewSurface
+  metals, ≈ 0.8 for OpenPBR metals (there the Lambertian's color is the highlight's C⊥/C∥ ratio).
 - ``preview_diffuse_<family> = (a⊥, a∥)``: the linear map of the Smits diffuse lobe (its two
   folded colors) to UsdPreviewSurface's diffuseColor × (1 − F0).
 
@@ -33,12 +43,27 @@ a⊥·C⊥ + a∥·C∥ divided by what the target's layering takes away (Previe
 Standard Surface: the cosine-weighted average of 1 − E_spec(μo), computed per point from
 MaterialX's albedo table).
 
+*Metals in OpenPBR / Standard Surface.* OpenPBR's metal is specular_weight × the F82-tint Schlick
+curve (F0 = base_color, F90 = 1, F(1/7) = tint·Schlick(1/7)): specular_weight = max F90 of the
+fitted Schlick pair, base_color = F0 / specular_weight, specular_color (the tint) matches the fitted
+curve at μ = 1/7. Both targets add Kulla–Conty multiple scattering to metals; the fitted colors
+are divided by its share (:func:`_ms_scale`). The inverse maps apply the same relations backwards.
+
+*Inverse fits and roughness.* ``preview_to_smits`` / ``openpbr_to_smits`` keep the Smits roughness
+ρ ≤ ``RHO_MAX`` (at ρ = 1, r = ρ² = 1 leaves no highlight energy; rough targets once came back
+black) and set the cone with the size cheats; the cone comes from the exact inverse of the
+single-lobe lookup (linear in g over ln cone). Targets rougher than the tables can return come
+back at the roughest reachable value with the highlight energy kept (dielectrics above ≈ 0.72,
+UsdPreviewSurface metals above ≈ 0.93).
+
 *Lobes to slots.* The Smits source (a :class:`usdsmits.Stack`, a :class:`usdsmits.SmitsParams`
 or a collapsed :class:`usdsmits.LobeSet`) is collapsed to its front reflected lobes (1 diffuse,
 ≤ 2 specular, ≤ 2 reflection). The sharpest highlight goes to the target's coat / clearcoat when
-it is achromatic and merging it with the others would leave a residual above ``COAT_SPLIT``
-(the table's residual), "where that fits best"; every other highlight merges into the base
-specular (pairwise, sharpest first, through the merge table).
+it is achromatic and merging it with the others would cost more than ``COAT_SPLIT`` in residual
+(the table's merged residual minus the residuals of the lobes fitted alone), or, for Storm, its
+fitted F90 is far below 1 (the ε-inflated base specular cannot scale F90, the clearcoat weight
+can); every other highlight merges into the base specular (pairwise, sharpest first, through the
+merge table).
 
 *Which UsdPreviewSurface.* By default the fit targets Storm's shader exactly (``exact=True``,
 family ``storm``), since that is what renders UsdPreviewSurface in usdview: Storm's NDF
@@ -47,7 +72,8 @@ allows (F90 is fixed at 1 in the specular workflow, so smooth grazing highlights
 in Storm whatever the fit does). ``exact=False`` fits the textbook model; errors are reported
 against both in the fidelity bench. Workflow per point: specular workflow (F0 = specularColor,
 F90 = 1, free diffuse) unless the highlight is metal-like with F0 ≈ F90 and no diffuse, where the
-metallic workflow (F0 = F90 = diffuseColor) fits better.
+metallic workflow (F0 = F90 = diffuseColor, the Smits Lambertian r part merged into the lobe) fits
+better.
 
 Public API
 ----------
@@ -98,12 +124,14 @@ __all__ = [
 
 TABLE_PATH = os.path.join(os.path.dirname(os.path.abspath(__file__)), "tables", "fits.npz")
 FAMILIES = ("storm", "ggx", "mx")
-#: merge residual above which the sharpest achromatic highlight goes to the coat slot
+#: merge penalty (residual of the merged fit minus the energy-weighted residuals of the lobes fitted
+#: alone) above which the sharpest achromatic highlight goes to the coat slot
 COAT_SPLIT = 0.12
 FEATURES = ("anisotropy", "transmission", "transmission_color", "thin", "diffuse_normal", "normal",
             "fresnel_grazing", "fresnel_chroma", "highlight_lobes", "coat_tint", "clearcoat_fresnel",
             "diffuse_under_metal", "emission", "opacity_color", "specular_tint")
-_FIT_EPS = 0.1
+#: largest Smits roughness the inverse fits use (highlight energy (1 − ρ²) stays ≥ 0.36)
+RHO_MAX = 0.8
 
 
 # ----------------------------------------------------------------------------- quadrature
@@ -1032,6 +1060,43 @@ def single_lookup(family, cone):
     return g, k
 
 
+def lambert_lookup(family, cone, share):
+    """(roughness, gain, residual) of the best single target lobe for one white Smits lobe of
+    ``cone`` degrees holding energy share ``share`` plus a white Lambertian holding 1 − share."""
+    T = load_tables()
+    tab = T[f"lambert_{family}"]
+    lc = np.log(T["cones"])
+    i, fi = _interp_idx(np.log(np.clip(cone, T["cones"][0], T["cones"][-1])), lc)
+    k, fk = _interp_idx(np.clip(np.asarray(share, dtype=np.float64), 0, 1), T["lambert_shares"])
+    out = 0.0
+    for di, wi_ in ((0, 1 - fi), (1, fi)):
+        for dk, wk in ((0, 1 - fk), (1, fk)):
+            out = out + (wi_ * wk)[..., None] * tab[i + di, k + dk]
+    return out[..., 0], out[..., 1], out[..., 2]
+
+
+def _lambert_merge(family, g, f0, f90, lam):
+    """Merge a fitted highlight (roughness ``g``, gain-applied ``f0``/``f90``) with a Lambertian
+    of color ``lam`` (P, 3) into one target lobe: (roughness, F0, F90, merged). Used where the
+    target is a metal (no diffuse to hold the Smits metal's Lambertian part)."""
+    c = cone_for_roughness(family, g)
+    _, k = single_lookup(family, c)
+    hp, hq = f0 / np.maximum(k, 1e-9)[:, None], f90 / np.maximum(k, 1e-9)[:, None]
+    eh = _lum(hp * (1 - _ET) + hq * _ET)
+    el = _lum(lam)
+    tot = eh + el
+    share = np.where(tot > 0, eh / np.where(tot > 0, tot, 1.0), 1.0)
+    g2, k2, r2 = lambert_lookup(family, c, share)
+    # only where one lobe holds both well (a broad highlight): what merging costs over fitting the
+    # highlight and the Lambertian alone stays under COAT_SPLIT; else the Lambertian stays a diffuse
+    # (a sharp highlight under dust keeps its roughness)
+    _, _, r_h = lambert_lookup(family, c, np.ones_like(share))
+    _, _, r_l = lambert_lookup(family, c, np.zeros_like(share))
+    on = (el > 1e-9) & (r2 - (share * r_h + (1 - share) * r_l) <= COAT_SPLIT)
+    return (np.where(on, g2, g), np.where(on[:, None], k2[:, None] * (hp + lam), f0),
+            np.where(on[:, None], k2[:, None] * (hq + lam), f90), on)
+
+
 def cone_for_roughness(family, roughness):
     """Inverse of :func:`single_lookup`: the Smits cone (degrees) whose best fit is ``roughness``."""
     T = load_tables()
@@ -1039,8 +1104,10 @@ def cone_for_roughness(family, roughness):
     g = T[f"merge_{family}"][np.arange(len(cones)), np.arange(len(cones)), -1, 0]
     g = np.maximum.accumulate(g)
     lg = np.log(np.maximum(g, 1e-6))
-    r = np.log(np.clip(np.asarray(roughness, dtype=np.float64), 1e-6, None))
-    c = np.exp(np.interp(r, lg + np.arange(len(lg)) * 1e-9, np.log(cones)))
+    rr = np.asarray(roughness, dtype=np.float64)
+    r = np.log(np.clip(rr, 1e-6, None))
+    # the lookups interpolate g linearly in ln(cone): invert exactly that
+    c = np.exp(np.interp(rr, g + np.arange(len(g)) * 1e-9, np.log(cones)))
     # extrapolate proportionally beyond the table (cone ∝ roughness for narrow lobes)
     lo = r < lg[0]
     c = np.where(lo, cones[0] * np.exp(r - lg[0]), c)
@@ -1166,7 +1233,11 @@ def _merge_group(lobes, family, P):
         es = np.where(sharp_is_a, ea, eb)
         share = np.where(tot > 0, es / np.where(tot > 0, tot, 1), 0.5)
         g, k, r = merge_lookup(family, cs, cb, share)
-        res = np.maximum(res, r)
+        # what merging costs over fitting each lobe alone (a single Smits lobe already leaves the
+        # Gaussian-vs-GGX shape residual, which no slot assignment changes)
+        _, _, r_s = merge_lookup(family, cs, cs, np.ones(P))
+        _, _, r_b = merge_lookup(family, cb, cb, np.ones(P))
+        res = np.maximum(res, r - (share * r_s + (1 - share) * r_b))
         cperp = cur["cperp"] + nxt["cperp"]
         cpar = cur["cpar"] + nxt["cpar"]
         # equivalent single Smits lobe: cone of the same fitted roughness, energy rescaled
@@ -1189,8 +1260,16 @@ def _assign(desc, family):
     rest = [H[i] for i in order[1:]]
     _, _, _, res_all, _ = _merge_group(H, family, P)
     tot = sum(h["energy"] for h in H)
-    ok = (_achromatic(sharp["cperp"]) & _achromatic(sharp["cpar"]) & (res_all > COAT_SPLIT)
-          & (sharp["energy"] > 0.02 * tot))
+    split = res_all > COAT_SPLIT
+    if family == "storm":
+        # Storm's NDF ε inflates a sharp lobe, and the base specular cannot scale its F90 (fixed at 1
+        # in the specular workflow) while the clearcoat weight scales the whole lobe: a sharp white
+        # highlight whose fitted F90 (gain·C∥) is far below 1 goes to the clearcoat
+        _, k_s = single_lookup(family, sharp["cone"])
+        split = split | (_lum(k_s[:, None] * sharp["cpar"]) < 0.5 * np.maximum(_lum(sharp["cpar"]), 1e-9))
+    # (per point: a slot without energy at this point is no second highlight)
+    ok = (_achromatic(sharp["cperp"]) & _achromatic(sharp["cpar"]) & split
+          & (sharp["energy"] > 0.02 * tot) & (tot - sharp["energy"] > 1e-3 * tot))
     return sharp, rest, ok
 
 
@@ -1259,11 +1338,16 @@ def smits_to_preview(src, exact=True):
     Dp, Dq = desc["D"]
     f0c = np.clip(f0, 0.0, 1.0)
     dc_spec = np.clip((a1 * Dp + a2 * Dq) / np.maximum(1.0 - f0c, 0.01), 0.0, None)
-    # metallic workflow (F0 = F90 = diffuseColor, no diffuse) where it fits better
-    metal_dc = np.clip(f0 * (1 - _ET) + f90 * _ET, 0.0, 1.0)
+    # metallic workflow (F0 = F90 = diffuseColor, no diffuse) where it fits better; for a metal-like
+    # highlight the Smits Lambertian part (a rough metal's r share) merges into the specular lobe
+    metal_like = _lum(f0) > 0.25 * _lum(f90)
+    gL, f0L, f90L, merged = _lambert_merge(family, g, f0, f90, np.where(metal_like[:, None], Dq, 0.0))
+    dq_left = np.where(merged[:, None], 0.0, Dq)
     err_spec = _lum(_schlick_fit_error(f0, f90, f0c, np.ones_like(f90)))
-    err_metal = _lum(_schlick_fit_error(f0, f90, metal_dc, metal_dc)) + _lum(a1 * Dp + a2 * Dq) ** 2
+    metal_dc = np.clip(f0L * (1 - _ET) + f90L * _ET, 0.0, 1.0)
+    err_metal = _lum(_schlick_fit_error(f0L, f90L, metal_dc, metal_dc)) + _lum(a1 * Dp + a2 * dq_left) ** 2
     metal_wf = err_metal < err_spec
+    g = np.where(metal_wf, gL, g)
     dc = np.where(metal_wf[:, None], metal_dc, dc_spec)
     # clearcoat: weight scales the whole lobe, ior gives its F0 (in the specular workflow ior only
     # affects the clearcoat; in the metallic workflow at metallic = 1 it does not matter)
@@ -1285,7 +1369,7 @@ def smits_to_preview(src, exact=True):
         dropped.add("fresnel_grazing")
     if np.any(metal_wf & (_lum(f90 - f0) > 0.1)):
         dropped.add("fresnel_grazing")
-    if np.any(metal_wf & (_lum(a1 * Dp + a2 * Dq) > 0.02)):
+    if np.any(metal_wf & (_lum(a1 * Dp + a2 * dq_left) > 0.02)):
         dropped.add("diffuse_under_metal")
     if np.any(res > COAT_SPLIT):
         dropped.add("highlight_lobes")
@@ -1340,6 +1424,20 @@ def _metal_share(desc, sc, f0, f90):
     return np.clip(m, 0.0, 1.0)
 
 
+def _ms_scale(f0, f90, g, forward):
+    """Per-channel factor on a metal's Schlick colors for the targets' Kulla–Conty term: with
+    E the white single-scattering albedo average at roughness g and F the Schlick average,
+    the total is F'·E + F'²E(1−E)/(1 − F'(1−E)); matching F·E gives F' = F/(1 + F(1−E))
+    (``forward``), and F = F'/(1 − F'(1−E)) back."""
+    E = mf.ggx_albedo_avg(np.clip(np.asarray(g, dtype=np.float64), 0, 1))[:, None]
+    fa = np.clip(f0 * (1 - _ET) + f90 * _ET, 0, None)
+    if forward:
+        fb = fa / (1 + fa * (1 - E))
+    else:
+        fb = fa / np.maximum(1 - np.minimum(fa, 1) * (1 - E), 1e-6)
+    return np.where(fa > 1e-9, fb / np.maximum(fa, 1e-12), 1.0)
+
+
 def _mx_fit(src, model_name):
     """Shared OpenPBR / Standard Surface fit: a dict of target fields and the dropped set."""
     desc = _descriptors(src)
@@ -1349,6 +1447,16 @@ def _mx_fit(src, model_name):
     (g, f0, f90), (gc, cf0, cf90), use_coat, res = _highlights(desc, "mx")
     m = _metal_share(desc, sc, f0, f90)
     Dp, Dq = desc["D"]
+    # a metal target has no diffuse: a metal-like highlight takes the Smits Lambertian part along
+    lamw = (m >= 0.5) & (_lum(f0) > 0.25 * _lum(f90))
+    gL, f0L, f90L, merged = _lambert_merge("mx", g, f0, f90, np.where(lamw[:, None], Dq, 0.0))
+    g, f0, f90 = gL, f0L, f90L
+    Dq = np.where(merged[:, None], 0.0, Dq)
+    # OpenPBR / Standard Surface metals add Kulla–Conty multiple scattering to the fitted
+    # single-scattering lobe: take that energy back out of the Fresnel colors
+    msk = _ms_scale(f0, f90, g, forward=True)
+    msk = np.where((m >= 0.5)[:, None], msk, 1.0)
+    f0, f90 = f0 * msk, f90 * msk
     cw = np.where(use_coat, np.clip(_lum(cf90), 0, 1), 0.0)
     cratio = np.clip(_lum(cf0) / np.maximum(_lum(cf90), 1e-9), 1e-4, 0.9)
     coat_ior = np.where(use_coat, mf.f0_to_ior(cratio), 1.5)
@@ -1376,6 +1484,16 @@ def _mx_fit(src, model_name):
     diel_color = np.clip(diff / one_m[:, None], 0, 1)
     if model_name == "ss":
         metal_color = np.clip(f0, 0, 1)
+    if model_name == "openpbr":
+        # OpenPBR's metal: specular_weight × F82-tint Schlick (F0 = base_color, F(1/7) = tint ×
+        # Schlick(1/7), F90 = 1). Match F90 = sw, F0 = sw·base_color and the Smits Schlick at μ̄ = 1/7
+        # (Hoffman's definition of the tint)
+        tb = (6.0 / 7.0) ** 5
+        msw = np.clip(f90.max(1), 1e-6, None)
+        mf0 = np.clip(f0 / msw[:, None], 0, 1)
+        want = f0 + (f90 - f0) * tb
+        mtint = np.clip(want / np.maximum(msw[:, None] * (mf0 + (1 - mf0) * tb), 1e-9), 0, 1)
+        metal_color = mf0
     em = m * _lum(f0 * (1 - _ET) + f90 * _ET)
     ed = (1 - m) * _lum(diff)
     wm = em / np.maximum(em + ed, 1e-12)
@@ -1385,6 +1503,8 @@ def _mx_fit(src, model_name):
         dropped.add("diffuse_under_metal")
     spec_color = np.where((m >= 0.5)[:, None], np.clip(f90 / np.maximum(f90.max(1, keepdims=True), 1e-9), 0, 1),
                           np.clip(f90, 0, 1))
+    if model_name == "openpbr":
+        spec_color = np.where((m >= 0.5)[:, None], mtint, spec_color)
     out = dict(m=m, base_color=base_color, rough=rough, eta=eta_d, sw=np.where(m >= 0.5, sw_lum / np.maximum(m, 1e-6)
                * 0 + sw_lum, 1.0), spec_color=spec_color, cw=cw, coat_ior=coat_ior, gc=np.clip(gc, 0, 1), f90=f90,
                use_coat=use_coat)
@@ -1503,6 +1623,86 @@ def _natural_curve(family, n=101):
     return rho, np.maximum.accumulate(g)
 
 
+def _lambert_split(family, g, f0, f90, metal):
+    """For metal points whose target roughness ``g`` exceeds what one Smits lobe fits: the split
+    into a 120° highlight (pre-gain colors A = ρ·B, B) and a Lambertian L = λ·ρ such that
+    :func:`_lambert_merge` returns (g, f0, f90): (mask, ρ, B, λ), or None where no point needs it.
+    The Smits layer ties the Lambertian's color to the highlight's C⊥/C∥ ratio ρ (both come from
+    ``color``), hence the fixed point on ρ."""
+    T = load_tables()
+    cones = T["cones"]
+    g_top = float(np.max(T[f"merge_{family}"][np.arange(len(cones)), np.arange(len(cones)), -1, 0]))
+    on = metal & (g > g_top + 1e-6)
+    if not np.any(on):
+        return None
+    P = g.shape[0]
+    lt = T[f"lambert_{family}"][-1]  # (shares, 3) at the largest cone
+    ls = T["lambert_shares"]
+    # g(share) decreases with the share: invert the piecewise-linear lookup exactly
+    s_need = np.interp(-np.minimum(g, lt[0, 0]), -lt[:, 0], ls)
+
+    def split(lmb, f0p, f90p):
+        rho = np.clip(f0p / f90p, 0, 1)
+        for _ in range(12):
+            A = np.maximum(f0p - lmb[:, None] * rho, 0.0)
+            B = np.maximum(f90p - lmb[:, None] * rho, 1e-9)
+            rho = np.clip(A / B, 0, 1)
+        return A, B, rho
+
+    def share(lmb, f0p, f90p):
+        A, B, rho = split(lmb, f0p, f90p)
+        eh = _lum(A * (1 - _ET) + B * _ET)
+        el = lmb * _lum(rho)
+        return eh / np.maximum(eh + el, 1e-12)
+
+    # a Lambertian beyond the darkest channel of the highlight cannot be carried (its color is
+    # the highlight's ratio): there the share stops short and the fitted roughness with it; the
+    # gain is then that of the share reached, so the colors still come back
+    s_cur = s_need
+    for _ in range(3):
+        _, k2, _ = lambert_lookup(family, np.full(P, cones[-1]), s_cur)
+        k2 = np.maximum(k2, 1e-9)[:, None]
+        f0p, f90p = np.clip(f0, 1e-6, None) / k2, np.clip(f90, 1e-6, None) / k2
+        hi = 0.97 * (f0p / np.maximum(np.clip(f0p / f90p, 1e-6, 1), 1e-6)).min(1)
+        a = np.zeros(P)
+        b = hi.copy()
+        for _ in range(40):
+            mid = 0.5 * (a + b)
+            big = share(mid, f0p, f90p) > s_need  # too much highlight: more Lambertian
+            a = np.where(big, mid, a)
+            b = np.where(big, b, mid)
+        lmb = np.where(on, 0.5 * (a + b), 0.0)
+        s_cur = np.where(on, share(lmb, f0p, f90p), 1.0)
+    A, B, rho = split(lmb, f0p, f90p)
+    if family in ("storm", "ggx"):
+        # UsdPreviewSurface's metallic workflow keeps only the average of the merged F0 and F90
+        # (diffuseColor = F0·(1 − 1/21) + F90/21): with a highlight that has no grazing part
+        # (fresnelGrazingScale 0) the Lambertian can take the highlight's own color, and every
+        # share is reachable
+        avg = f0 * (1 - _ET) + f90 * _ET
+        s_need = np.maximum(s_need, 0.01)  # a trace of highlight keeps the point metal-like
+        _, k2, _ = lambert_lookup(family, np.full(P, cones[-1]), s_need)
+        k2 = np.maximum(k2, 1e-9)[:, None]
+        A = s_need[:, None] * avg / (k2 * (1 - _ET))
+        Lc = (1 - s_need)[:, None] * avg / k2
+        cmax = np.maximum(avg.max(1, keepdims=True), 1e-9)
+        col = np.clip(avg / cmax, 1e-6, 1)
+        g_got = np.interp(-s_need, -ls[::-1], lt[::-1, 0])
+        e = _energy_ratio(g, np.where(on, g_got, g))
+        # pre-gain highlight C⊥ = tint·color (C∥ = 0), Lambertian = λ·color
+        return on, col, A / col * e[:, None], _lum(Lc) / np.maximum(_lum(col), 1e-9) * e, np.zeros(P)
+    # where the share stops short, the lobe comes back smoother: keep its energy
+    g_got = np.interp(-np.clip(s_cur, 0, 1), -ls[::-1], lt[::-1, 0])
+    e = _energy_ratio(g, np.where(on, g_got, g))
+    return on, rho, B * e[:, None], lmb * e, np.ones(P)
+
+
+def _energy_ratio(g, g_got):
+    """Cosine-weighted albedo of a white GGX lobe of roughness ``g`` over that of ``g_got``: the
+    factor that keeps the highlight's energy where a fit can only return the smoother ``g_got``."""
+    return mf.ggx_albedo_avg(np.clip(g, 0, 1)) / np.maximum(mf.ggx_albedo_avg(np.clip(g_got, 0, 1)), 1e-6)
+
+
 def _smits_layer(family, g, f0, f90, diffuse_target, tmu_fn, coat=None):
     """One Smits layer whose forward fit returns (g, F0, F90, diffuse) — see :func:`preview_to_smits`.
 
@@ -1512,8 +1712,20 @@ def _smits_layer(family, g, f0, f90, diffuse_target, tmu_fn, coat=None):
     table constants); ``coat``: optional (gc, cw, cf0_ratio) for a second, sharp white lobe.
     """
     P = g.shape[0]
+    # dielectrics rougher than a 120° Smits cone fits come back at that cone's roughness: keep the
+    # highlight's energy (metals go through _lambert_split below)
+    ratio0 = f0 / np.maximum(f90, 1e-9)
+    T_ = load_tables()
+    nc_ = len(T_["cones"])
+    g_top = float(np.max(T_[f"merge_{family}"][np.arange(nc_), np.arange(nc_), -1, 0]))
+    diel_hi = (_lum(ratio0) <= 0.25) & (g > g_top)
+    e = np.where(diel_hi, _energy_ratio(g, np.minimum(g, g_top)), 1.0)
+    f0, f90 = f0 * e[:, None], f90 * e[:, None]
     rho_tab, g_tab = _natural_curve(family)
     rho = np.interp(g, g_tab + np.arange(len(g_tab)) * 1e-9, rho_tab)
+    # the natural curve ends near 0.53 at ρ = 1, where r = ρ² = 1 leaves no highlight energy at all
+    # ((1 − r) factors): rougher targets keep ρ ≤ RHO_MAX and get their cone from the size cheats
+    rho = np.minimum(rho, RHO_MAX)
     has_coat = coat is not None and np.any(coat[1] > 0)
     if has_coat:
         rho = np.where(coat[1] > 0, np.clip(rho, 0.15, 0.45), rho)
@@ -1560,11 +1772,22 @@ def _smits_layer(family, g, f0, f90, diffuse_target, tmu_fn, coat=None):
     want = diffuse_target * norm
     got = color * denom
     ds = np.where(_lum(got) > 1e-9, _lum(want) / np.maximum(_lum(got), 1e-12), 0.0)
+    # metals rougher than a 120° Smits cone fits: the highlight at 120° plus the layer's Lambertian
+    # r part, which the forward fit merges back into the target lobe (see _lambert_merge)
+    lam = _lambert_split(family, g, f0, f90, metal)
+    fgs = 1.0
+    if lam is not None:
+        on, rho_l, tint_l, ds_l, fgs_l = lam
+        fgs = np.where(on, fgs_l, 1.0)
+        color = np.where(on[:, None], rho_l, color)
+        tint = np.where(on[:, None], tint_l * kb[:, None], tint)
+        refl_tint = np.where(on[:, None], tint, refl_tint)
+        ds = np.where(on, ds_l / np.maximum(r, 1e-9), ds)
     params = SmitsParams(
         color=color, roughness=rho, metallic=metal.astype(np.float64), diffuse_scale=ds,
         specular_scale=spec_scale, reflection_scale=refl_scale, specular_tint=np.clip(tint, 0, None),
         reflection_tint=np.clip(refl_tint, 0, None), specular_size=np.where(use_refl, 1.0, size_s),
-        reflection_size=refl_size, fresnel_normal_scale=np.where(metal, 1.0, fns), fresnel_grazing_scale=1.0)
+        reflection_size=refl_size, fresnel_normal_scale=np.where(metal, 1.0, fns), fresnel_grazing_scale=fgs)
     return params, metal
 
 
@@ -1644,7 +1867,13 @@ def openpbr_to_smits(params):
     is_metal = metal >= 0.5
     sw = qd["specular_weight"]
     f0 = np.where(is_metal[:, None], bc * sw[:, None], (qd["specular_color"] * f0_d[:, None]))
-    f90 = np.where(is_metal[:, None], sw[:, None] * qd["specular_color"], qd["specular_color"])
+    # metal: the Schlick pair (F0, F90) that agrees with the F82-tint curve at μ = 1 and μ̄ = 1/7
+    tb = (6.0 / 7.0) ** 5
+    f82 = sw[:, None] * qd["specular_color"] * (bc + (1 - bc) * tb)
+    f90_m = np.maximum(f0 + (f82 - f0) / tb, 0.0)
+    f90 = np.where(is_metal[:, None], f90_m, qd["specular_color"])
+    msk = np.where(is_metal[:, None], _ms_scale(f0, f90, qd["r_spec"], forward=False), 1.0)
+    f0, f90 = f0 * msk, f90 * msk
     f0 = f0 * coat_avg[:, None]
     f90 = f90 * coat_avg[:, None]
     rough = qd["r_spec"]
@@ -1690,6 +1919,8 @@ def standard_surface_to_smits(params):
     sw = qd["specular"]
     f0 = np.where(is_metal[:, None], bc, sw[:, None] * qd["specular_color"] * f0_d[:, None])
     f90 = np.where(is_metal[:, None], sw[:, None] * qd["specular_color"], sw[:, None] * qd["specular_color"])
+    msk = np.where(is_metal[:, None], _ms_scale(f0, f90, qd["r_main"], forward=False), 1.0)
+    f0, f90 = f0 * msk, f90 * msk
     f0 = f0 * coat_avg[:, None]
     f90 = f90 * coat_avg[:, None]
     rough = qd["r_main"]

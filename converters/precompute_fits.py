@@ -6,9 +6,12 @@ For each target lobe family (``storm``: Storm's previewSurface specular with its
 textbook UsdPreviewSurface specular; ``mx``: MaterialX GGX with height-correlated Smith, as OpenPBR
 and Standard Surface use), and each pair of white Smits highlight lobes (cones ``cones[i] ≤
 cones[j]`` degrees, energy share ``shares[k]`` in the sharp one), find the roughness g and gain k
-minimising Σ W (k·T_g − S)² / (S + 0.1) on the fit quadrature (:func:`converters.fit.direction_grid`):
-the gain in closed form (variable projection), g by a log-spaced scan refined with bounded Brent.
-Also the UsdPreviewSurface diffuse linear map (a⊥, a∥) per family (plain L2 projection).
+minimising the relative L1 Σ W |k·T_g − S| / Σ W S on the fit quadrature
+(:func:`converters.fit.direction_grid`), the gain matching the energy (Σ W k T_g = Σ W S), g by a
+log-spaced scan refined with bounded Brent.
+``lambert_<family>[i, k]``: the same for one Smits lobe of cone ``cones[i]`` holding energy share
+``lambert_shares[k]`` plus a white Lambertian holding the rest. Also the UsdPreviewSurface diffuse
+linear map (a⊥, a∥) per family (plain L2 projection).
 """
 
 from __future__ import annotations
@@ -40,7 +43,17 @@ from usdsmits.model.lobes import Lobe, LobeSet  # noqa: E402
 
 CONES = np.geomspace(0.05, 120.0, 14)
 SHARES = np.linspace(0.0, 1.0, 6)
+#: energy shares of the Smits lobe in the lobe + Lambertian table
+LSHARES = np.linspace(0.0, 1.0, 11)
 G_MIN = 0.002
+#: MaterialX GGX clamps α ≥ 1e-4 (roughness 0.01) and its D carries a 1e-12 in the denominator, so
+#: below ~0.01 every roughness evaluates alike: scan from there
+G_MIN_FAMILY = {"mx": 0.01}
+#: gains above this are not representable (F0 ≤ 1) and only arise where the target cannot resolve
+#: the lobe (MaterialX GGX under 0.2°): the energy match is capped there
+GAIN_MAX = 2.0
+#: the Lambertian table needs more: the roughest GGX lobes keep little of their energy single-scattered
+LAMBERT_GAIN_MAX = 4.0
 
 
 def fit_grid():
@@ -70,31 +83,39 @@ def target_white(family, g, wo, wi):
     return mf.ggx_reflection(wo, wi, mf.alpha_from_roughness(float(g)), None)[0]
 
 
-def fit_lobe(family, S, wo, wi, W):
-    inv = W / (S + F._FIT_EPS)
+def _l1_energy(family, u, S, wo, wi, W, SW, gain_max=None):
+    """(relative L1, gain, T) of gain × target lobe of roughness e^u against S, gain matching energy."""
+    T = target_white(family, math.exp(u), wo, wi)
+    cap = GAIN_MAX if gain_max is None else gain_max
+    k = min(max(float(np.sum(W * S) / max(np.sum(W * T), 1e-300)), 0.0), cap)
+    return float(np.sum(W * np.abs(k * T - S)) / SW), k, T
 
-    def solve(u):
-        T = target_white(family, math.exp(u), wo, wi)
-        k = max(float(np.sum(inv * T * S) / max(np.sum(inv * T * T), 1e-300)), 0.0)
-        return float(np.sum(inv * (k * T - S) ** 2)), k, T
 
-    us = np.linspace(math.log(G_MIN), 0.0, 28)
-    vals = [solve(u)[0] for u in us]
+def fit_lobe(family, S, wo, wi, W, gain_max=None):
+    """Best (roughness, gain, residual) of one target lobe for the Smits values ``S``.
+
+    Objective: the reported figure itself, the relative L1 of the cosine-weighted BSDFs
+    Σ W |k·T_g − S| / Σ W S, with the gain k matching the energy (Σ W k T_g = Σ W S, capped at
+    GAIN_MAX or ``gain_max``; so the directional albedo averaged over view cosines is kept); g by a log-spaced scan refined
+    with bounded Brent. (An earlier relative-L2 objective weighted by 1/(S + 0.1) let the
+    GGX tails dominate and fitted sharp lobes with a fraction of their energy.)
+    """
+    SW = max(float(np.sum(W * S)), 1e-300)
+    g_lo = G_MIN_FAMILY.get(family, G_MIN)
+    us = np.linspace(math.log(g_lo), 0.0, 40)
+    vals = [_l1_energy(family, u, S, wo, wi, W, SW, gain_max)[0] for u in us]
     i = int(np.argmin(vals))
     lo, hi = us[max(i - 1, 0)], us[min(i + 1, len(us) - 1)]
-    if hi > lo:
-        r = minimize_scalar(lambda u: solve(u)[0], bounds=(lo, hi), method="bounded", options=dict(xatol=1e-3))
-        u = float(r.x) if r.fun <= vals[i] else us[i]
-    else:
-        u = us[i]
-    _, k, T = solve(u)
-    resid = float(np.sum(W * np.abs(k * T - S)) / max(np.sum(W * S), 1e-300))
+    r = minimize_scalar(lambda u: _l1_energy(family, u, S, wo, wi, W, SW, gain_max)[0], bounds=(lo, hi),
+                        method="bounded", options=dict(xatol=1e-4))
+    u = float(r.x) if r.fun <= vals[i] else us[i]
+    resid, k, _ = _l1_energy(family, u, S, wo, wi, W, SW, gain_max)
     return math.exp(u), k, resid
 
 
 def build(families=F.FAMILIES, cones=CONES, shares=SHARES, log=print):
     wo, wi, W, _ = fit_grid()
-    out = {"cones": cones, "shares": shares}
+    out = {"cones": cones, "shares": shares, "lambert_shares": LSHARES}
     nc, ns = len(cones), len(shares)
     for fam in families:
         t0 = time.time()
@@ -116,7 +137,17 @@ def build(families=F.FAMILIES, cones=CONES, shares=SHARES, log=print):
                 for k in range(ns):
                     tab[j, i, ns - 1 - k] = tab[i, j, k]
         out[f"merge_{fam}"] = tab
-        log(f"merge_{fam}: {time.time() - t0:.1f} s")
+        # a Smits lobe (share s) plus a white Lambertian μi/π (share 1 − s): how a metal target,
+        # which has no diffuse, holds a rough Smits metal's Lambertian part (and rougher GGX lobes
+        # than a 120° Smits cone can give)
+        lam = np.zeros((nc, len(LSHARES), 3))
+        lamb = wi[:, 2] / math.pi
+        for i in range(nc):
+            one = smits_white(cones[i], cones[i], 1.0, wo, wi)
+            for k, s in enumerate(LSHARES):
+                lam[i, k] = fit_lobe(fam, s * one + (1.0 - s) * lamb, wo, wi, W, LAMBERT_GAIN_MAX)
+        out[f"lambert_{fam}"] = lam
+        log(f"merge_{fam} + lambert_{fam}: {time.time() - t0:.1f} s")
     # UsdPreviewSurface diffuse map: Ψ = (1 − (1 − h·wo)^5)·μi/π_f against the Smits bases
     h = wo + wi
     h /= np.linalg.norm(h, axis=1, keepdims=True)
