@@ -7,6 +7,7 @@ import pytest
 from pxr import Usd
 
 import usdsmits as us
+from usdsmits import SmitsError
 from usdsmits.patterns import ShadingPoints, UVTexture
 from usdsmits.usd.evaluate import evaluate_graph
 from usdsmits.usd.material import read_material, smits_materials
@@ -131,3 +132,28 @@ def test_unknown_pattern_node_is_reported_at_compile_time():
     graph.layers[1].presence.node.id = "ND_noise3d_float"
     with pytest.raises(us.SmitsError, match="ND_noise3d_float"):
         graph.compile()
+
+
+def test_texture_values_a_hair_out_of_range_are_clamped(tmp_path):
+    """Filtering and half floats round a texture a hair past 1: clamped back; further is an error."""
+    import OpenImageIO as oiio
+
+    from usdsmits.patterns import ShadingPoints
+    from usdsmits.usd.material import Asset, Connection, LayerRecord, MaterialGraph, PatternNode
+
+    def graph_with(value):
+        path = str(tmp_path / f"m{value}.exr")
+        buf = oiio.ImageBuf(oiio.ImageSpec(2, 2, 1, oiio.FLOAT))
+        buf.set_pixels(oiio.ROI(), np.full((2, 2, 1), value, np.float32))
+        assert buf.write(path)
+        node = PatternNode("/M/Metal", "UsdUVTexture", {"file": Asset(path, path), "sourceColorSpace": "raw"},
+                           {"r": "float"})
+        rec = LayerRecord()
+        rec.inputs["metallic"] = Connection(node.path, node.id, "r", node)
+        return MaterialGraph([rec], path="/M")
+
+    pts = ShadingPoints(st=[[0.25, 0.25], [0.75, 0.75]])
+    stack = graph_with(1.001).evaluate(pts)
+    assert np.all(np.asarray(stack.layers[0].params.metallic) == 1.0)
+    with pytest.raises(SmitsError, match="metallic"):
+        graph_with(1.1).evaluate(pts)

@@ -206,5 +206,15 @@ def main(argv=None):
     return 0
 
 
+def _cli():
+    from usdsmits.errors import SmitsError
+
+    try:
+        return main()
+    except SmitsError as exc:
+        print(f"side_by_side: {exc}", file=sys.stderr)
+        return 2
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(_cli())

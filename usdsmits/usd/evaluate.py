@@ -174,6 +174,21 @@ def compile_graph(graph: MaterialGraph, working_space: str = "lin_rec709") -> Co
     return CompiledGraph(graph, working_space)
 
 
+#: How far outside its range a texture-driven input may land and still be clamped back (texture
+#: filtering and half-float storage round a hair past 0 and 1); anything further is an error.
+RANGE_SLACK = 2e-3
+
+
+def _snap_to_range(value, spec):
+    arr = np.asarray(value, dtype=np.float64)
+    if spec.kind == "bool" or not np.all(np.isfinite(arr)):
+        return value  # SmitsParams names the field
+    lo = -np.inf if spec.low is None else spec.low
+    hi = np.inf if spec.high is None else spec.high
+    near = (arr >= lo - RANGE_SLACK) & (arr <= hi + RANGE_SLACK)
+    return np.where(near, np.clip(arr, lo, hi), arr)
+
+
 def evaluate_graph(graph: MaterialGraph, points: ShadingPoints, working_space: str = "lin_rec709",
                    fast: bool | None = None, _objects: dict | None = None):
     """The :class:`usdsmits.Stack` of ``graph`` at ``points`` (every connected input evaluated)."""
@@ -188,7 +203,10 @@ def evaluate_graph(graph: MaterialGraph, points: ShadingPoints, working_space: s
         kwargs = {}
         for spec in PARAM_SPECS:
             raw = rec.inputs.get(spec.name, spec.default)
-            kwargs[spec.name] = ev.value(raw, spec.name, where)
+            value = ev.value(raw, spec.name, where)
+            if isinstance(raw, Connection):
+                value = _snap_to_range(value, spec)
+            kwargs[spec.name] = value
         try:
             params = SmitsParams(**kwargs)
         except SmitsError as exc:
