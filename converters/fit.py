@@ -1199,9 +1199,10 @@ def _stack_scalars(src, P):
         t = a * tt + (1 - a) * t
         tc = a[:, None] * b["transmission_color"] + (1 - a[:, None]) * tc
         out["thin"] = out["thin"] | (np.asarray(b["thin"]) & (tt > 0))
-        if np.any(np.abs(b["specular_tint"] - b["specular_tint"].mean(1, keepdims=True)) > 0.05) or \
-                np.any(np.abs(b["reflection_tint"] - b["reflection_tint"].mean(1, keepdims=True)) > 0.05):
-            out["specular_tint"] = True
+        # per point: a chromatic tint the targets cannot hold
+        tinted = (np.abs(b["specular_tint"] - b["specular_tint"].mean(1, keepdims=True)).max(1) > 0.05) | \
+            (np.abs(b["reflection_tint"] - b["reflection_tint"].mean(1, keepdims=True)).max(1) > 0.05)
+        out["specular_tint"] = np.logical_or(out["specular_tint"], tinted)
         if layer.diffuse_normal is not None:
             out["diffuse_normal"] = True
         if layer.normal is not None and k:
@@ -1295,22 +1296,33 @@ def _highlights(desc, family):
 
 
 def _common_dropped(desc, sc, dropped, has_transmission=False, has_thin=False):
-    if np.any(desc["aniso"]):
-        dropped.add("anisotropy")
-    if np.any(_lum(desc["trans"]) > 1e-3):
-        if not has_transmission:
-            dropped.add("transmission")
-        elif np.any(np.abs(sc["transmission_color"] - sc["transmission_color"].mean(1, keepdims=True)) > 1e-3) \
-                and not has_transmission:
-            dropped.add("transmission_color")
-    if np.any(sc["thin"]) and not has_thin:
-        dropped.add("thin")
-    if sc["diffuse_normal"]:
-        dropped.add("diffuse_normal")
-    if sc["normal"]:
-        dropped.add("normal")
-    if sc["specular_tint"]:
-        dropped.add("specular_tint")
+    dropped.flag("anisotropy", desc["aniso"])
+    if not has_transmission:
+        dropped.flag("transmission", _lum(desc["trans"]) > 1e-3)
+    if not has_thin:
+        dropped.flag("thin", sc["thin"])
+    dropped.flag("diffuse_normal", sc["diffuse_normal"])
+    dropped.flag("normal", sc["normal"])
+    dropped.flag("specular_tint", sc["specular_tint"])
+
+
+class _Dropped:
+    """Features a fit could not carry, per point: ``flag(name, mask)`` (a scalar flags every point)."""
+
+    def __init__(self):
+        self.masks = {}
+
+    def flag(self, name, mask):
+        m = np.asarray(mask, dtype=bool)
+        m = m.any(axis=-1) if m.ndim == 2 else m.ravel()   # per-channel conditions: any channel
+        prev = self.masks.get(name)
+        self.masks[name] = m if prev is None else np.logical_or(prev, m)
+
+    def add(self, name):
+        self.flag(name, True)
+
+    def names(self):
+        return sorted(name for name, m in self.masks.items() if np.any(m))
 
 
 # Fresnel moments of t = (1 − cosθ)^5 under the cosine-weighted hemisphere
@@ -1322,7 +1334,7 @@ def _schlick_fit_error(a, b, a2, b2):
     return da * da * (1 - 2 * _ET + _ET2) + 2 * da * db * (_ET - _ET2) + db * db * _ET2
 
 
-def smits_to_preview(src, exact=True):
+def smits_to_preview(src, exact=True, masks=False):
     """Fitted UsdPreviewSurface parameters (N points) and the dropped features.
 
     ``exact``: fit Storm's shader (default) or the textbook model (family ``ggx``).
@@ -1331,7 +1343,7 @@ def smits_to_preview(src, exact=True):
     desc = _descriptors(src)
     P = desc["P"]
     sc = _stack_scalars(src, P)
-    dropped = set()
+    dropped = _Dropped()
     (g, f0, f90), (gc, cf0, cf90), use_coat, res = _highlights(desc, family)
     T = load_tables()
     a1, a2 = T[f"preview_diffuse_{family}"]
@@ -1365,21 +1377,14 @@ def smits_to_preview(src, exact=True):
         opacity_mode="presence" if np.any(desc["opacity"] < 1) else "transparent")
     _common_dropped(desc, sc, dropped)
     hl_energy = _lum(f0 * (1 - _ET) + f90 * _ET)
-    if np.any((~metal_wf) & (np.abs(_lum(f90) - 1.0) > 0.25) & (hl_energy > 0.01)):
-        dropped.add("fresnel_grazing")
-    if np.any(metal_wf & (_lum(f90 - f0) > 0.1)):
-        dropped.add("fresnel_grazing")
-    if np.any(metal_wf & (_lum(a1 * Dp + a2 * dq_left) > 0.02)):
-        dropped.add("diffuse_under_metal")
-    if np.any(res > COAT_SPLIT):
-        dropped.add("highlight_lobes")
-    if np.any(use_coat & ~_achromatic(cf0)):
-        dropped.add("clearcoat_fresnel")
-    if np.any(np.abs(sc["coat_color"] - 1) > 0.02):
-        dropped.add("coat_tint")
-    if np.any(~metal_wf & ~_achromatic(f90, 0.15) & (hl_energy > 0.01)):
-        dropped.add("fresnel_chroma")
-    return out, sorted(dropped)
+    dropped.flag("fresnel_grazing", (~metal_wf) & (np.abs(_lum(f90) - 1.0) > 0.25) & (hl_energy > 0.01))
+    dropped.flag("fresnel_grazing", metal_wf & (_lum(f90 - f0) > 0.1))
+    dropped.flag("diffuse_under_metal", metal_wf & (_lum(a1 * Dp + a2 * dq_left) > 0.02))
+    dropped.flag("highlight_lobes", res > COAT_SPLIT)
+    dropped.flag("clearcoat_fresnel", use_coat & ~_achromatic(cf0))
+    dropped.flag("coat_tint", np.abs(sc["coat_color"] - 1).max(-1) > 0.02)
+    dropped.flag("fresnel_chroma", ~metal_wf & ~_achromatic(f90, 0.15) & (hl_energy > 0.01))
+    return out, (dropped.masks if masks else dropped.names())
 
 
 def _avg_one_minus(E_fn, n=16):
@@ -1443,7 +1448,7 @@ def _mx_fit(src, model_name):
     desc = _descriptors(src)
     P = desc["P"]
     sc = _stack_scalars(src, P)
-    dropped = set()
+    dropped = _Dropped()
     (g, f0, f90), (gc, cf0, cf90), use_coat, res = _highlights(desc, "mx")
     m = _metal_share(desc, sc, f0, f90)
     Dp, Dq = desc["D"]
@@ -1477,7 +1482,7 @@ def _mx_fit(src, model_name):
     # diffuse under the dielectric specular (albedo scaling 1 − w·E(μo)) and the coat
     E = np.stack([mf.diel_albedo(np.full(P, mu), rough, eta_d) for mu in _GLMU], 1)
     spec_w = np.clip(np.where(m >= 0.5, 1.0, _lum(f90)), 0, 1) if model_name == "ss" else 1.0
-    tmu = (1 - spec_w * E if model_name == "ss" else 1 - E) * coat_t
+    tmu = (1 - np.asarray(spec_w)[..., None] * E if model_name == "ss" else 1 - E) * coat_t
     a1, a2 = _diffuse_coeffs(tmu)
     diff = np.clip(a1[:, None] * Dp + a2[:, None] * Dq, 0, None)
     one_m = np.maximum((1 - m) * (1 - np.clip(sc["transmission"], 0, 0.999)), 1e-6)
@@ -1499,8 +1504,7 @@ def _mx_fit(src, model_name):
     wm = em / np.maximum(em + ed, 1e-12)
     wm = np.where(m >= 1 - 1e-9, 1.0, np.where(m <= 1e-9, 0.0, wm))
     base_color = wm[:, None] * metal_color + (1 - wm[:, None]) * diel_color
-    if np.any((m > 0.01) & (m < 0.99) & (np.abs(metal_color - diel_color).max(1) > 0.1) & (ed > 0.01)):
-        dropped.add("diffuse_under_metal")
+    dropped.flag("diffuse_under_metal", (m > 0.01) & (m < 0.99) & (np.abs(metal_color - diel_color).max(1) > 0.1) & (ed > 0.01))
     spec_color = np.where((m >= 0.5)[:, None], np.clip(f90 / np.maximum(f90.max(1, keepdims=True), 1e-9), 0, 1),
                           np.clip(f90, 0, 1))
     if model_name == "openpbr":
@@ -1509,14 +1513,13 @@ def _mx_fit(src, model_name):
                * 0 + sw_lum, 1.0), spec_color=spec_color, cw=cw, coat_ior=coat_ior, gc=np.clip(gc, 0, 1), f90=f90,
                use_coat=use_coat)
     _common_dropped(desc, sc, dropped, has_transmission=True, has_thin=True)
-    if np.any(res > COAT_SPLIT):
-        dropped.add("highlight_lobes")
-    if np.any(np.abs(sc["coat_color"] - 1) > 0.02) and model_name == "none":
-        dropped.add("coat_tint")
+    dropped.flag("highlight_lobes", res > COAT_SPLIT)
+    if model_name == "none":
+        dropped.flag("coat_tint", np.abs(sc["coat_color"] - 1).max(-1) > 0.02)
     return desc, sc, out, dropped
 
 
-def smits_to_openpbr(src):
+def smits_to_openpbr(src, masks=False):
     """Fitted OpenPBR Surface parameters (N points) and the dropped features."""
     desc, sc, q, dropped = _mx_fit(src, "openpbr")
     P = desc["P"]
@@ -1541,10 +1544,10 @@ def smits_to_openpbr(src):
         coat_darkening=0.0, emission_luminance=np.where(desc["emission"].max(1) > 0, 1.0, 0.0),
         emission_color=desc["emission"], geometry_opacity=np.clip(desc["opacity"], 0, 1),
         geometry_thin_walled=sc["thin"])
-    return out, sorted(dropped)
+    return out, (dropped.masks if masks else dropped.names())
 
 
-def smits_to_standard_surface(src):
+def smits_to_standard_surface(src, masks=False):
     """Fitted Standard Surface parameters (N points) and the dropped features."""
     desc, sc, q, dropped = _mx_fit(src, "ss")
     metal = q["m"] >= 0.5
@@ -1559,7 +1562,7 @@ def smits_to_standard_surface(src):
         coat=q["cw"], coat_color=np.clip(sc["coat_color"], 0, 1), coat_roughness=q["gc"], coat_IOR=q["coat_ior"],
         emission=np.where(desc["emission"].max(1) > 0, 1.0, 0.0), emission_color=desc["emission"],
         opacity=np.repeat(np.clip(desc["opacity"], 0, 1)[:, None], 3, 1), thin_walled=sc["thin"])
-    return out, sorted(dropped)
+    return out, (dropped.masks if masks else dropped.names())
 
 
 # ----------------------------------------------------------------------------- copy baselines

@@ -311,3 +311,34 @@ def test_convert_cli_writes_the_report(tmp_path, capsys):
     (m,) = data["materials"]
     assert set(m["targets"]) == {"preview"} and m["source_model"] == "SmitsSurface"
     assert "converted 1 material" in capsys.readouterr().out
+
+
+def test_materials_fitted_together_report_their_own_dropped_features(tmp_path):
+    """Constant materials are fitted in one batch; each keeps its own figures and dropped list."""
+    from usdsmits.usd.material import LayerRecord, MaterialGraph, write_material
+
+    src = tmp_path / "many.usda"
+    stage = Usd.Stage.CreateNew(str(src))
+    stage.SetMetadata("upAxis", "Y")
+    stage.SetMetadata("metersPerUnit", 1.0)
+    for name, aniso in (("Plain", 0.0), ("Brushed", 0.6), ("Plain2", 0.0)):
+        rec = LayerRecord()
+        rec.inputs.update(roughness=0.4, metallic=1.0, anisotropy=aniso)
+        write_material(stage, f"/Looks/{name}", MaterialGraph([rec], path=f"/Looks/{name}"))
+    stage.SetDefaultPrim(stage.GetPrimAtPath("/Looks"))
+    stage.Save()
+    rep = convert(src, tmp_path / "out.usda")
+    drops = {m.path: m.targets["preview"].dropped for m in rep.materials}
+    assert "anisotropy" in drops["/Looks/Brushed"]
+    assert "anisotropy" not in drops["/Looks/Plain"] and "anisotropy" not in drops["/Looks/Plain2"]
+    # the same figures as converting the material alone
+    from usdsmits.converters import fit
+    alone = fit.conversion_errors_batch(MaterialGraph([LayerRecord(inputs={**LayerRecord().inputs, "roughness": 0.4,
+                                                                            "metallic": 1.0, "anisotropy": 0.6})],
+                                                      path="/x").to_stack(),
+                                        fit.smits_to_preview(MaterialGraph([LayerRecord(inputs={
+                                            **LayerRecord().inputs, "roughness": 0.4, "metallic": 1.0,
+                                            "anisotropy": 0.6})], path="/x").to_stack(), exact=False)[0],
+                                        exact=False)
+    got = rep.material("/Looks/Brushed").targets["preview"].errors
+    assert abs(got["bsdf_rel_l1"] - float(alone["bsdf_rel_l1"][0])) < 1e-6

@@ -281,3 +281,20 @@ def test_openpbr_round_trip_roughness_sweep(kind):
     back, _ = F.smits_to_openpbr(s)
     e = F.conversion_errors_batch(p, back)["sphere_rmse"]
     assert np.all(e < 0.02), dict(zip(r.tolist(), e.round(4).tolist()))
+
+
+@pytest.mark.parametrize("direction", ["preview", "openpbr", "standard_surface"])
+def test_points_fit_as_they_would_alone_and_masks_name_each_points_drops(direction):
+    """N points at once = each point alone (values and dropped features), Standard Surface included."""
+    fn = {"preview": F.smits_to_preview, "openpbr": F.smits_to_openpbr,
+          "standard_surface": F.smits_to_standard_surface}[direction]
+    kw = dict(color=[[0.9, 0.6, 0.5], [0.5, 0.5, 0.5]], roughness=[0.3, 0.6], metallic=[1.0, 0.0],
+              anisotropy=[0.0, 0.5])
+    both, masks = fn(Stack([Layer(SmitsParams(**kw))]), masks=True)
+    for i in range(2):
+        one, names = fn(Stack([Layer(SmitsParams(**{k: v[i] for k, v in kw.items()}))]))
+        per = {k: np.broadcast_to(np.asarray(m).ravel(), (2,))[i] for k, m in masks.items()}
+        assert sorted(k for k, m in per.items() if m) == names
+        for field in ("roughness", "specular_roughness", "base_color", "diffuse_color"):
+            if hasattr(one, field):
+                assert np.allclose(np.asarray(getattr(both, field))[i], np.asarray(getattr(one, field)).ravel())

@@ -495,13 +495,15 @@ def _smits_stack(graph, cap=MAX_BAKE_RESOLUTION):
     return graph.evaluate(points), res, graph.evaluate(sub)
 
 
-def _fit_target(target: str, mtlx_model: str, stack, exact=True):
+def _fit_target(target: str, mtlx_model: str, stack, exact=True, masks=False):
+    """Fitted target params over the stack's points and the dropped features (names over all
+    points, or with ``masks`` a dict of per-point masks)."""
     fit, *_ = _converters()
     if target == "preview":
-        return fit.smits_to_preview(stack, exact=exact)
+        return fit.smits_to_preview(stack, exact=exact, masks=masks)
     if mtlx_model == "open_pbr":
-        return fit.smits_to_openpbr(stack)
-    return fit.smits_to_standard_surface(stack)
+        return fit.smits_to_openpbr(stack, masks=masks)
+    return fit.smits_to_standard_surface(stack, masks=masks)
 
 
 def _split_params(params, name, key_prefix, res, baker, color_fields):
@@ -976,16 +978,15 @@ def _point(v, i, is_color):
     return bool(x) if arr.dtype == bool else float(x)
 
 
-def _dropped_rows(fit, target, mtlx_model, stack, n, union, exact):
-    """The dropped features of each of the ``n`` points (the fit reports them over all points)."""
-    if not union:
-        return [[] for _ in range(n)]
-    masks = getattr(fit, "dropped_masks", None)
-    if masks is not None:
-        per = masks(target if target == "preview" else mtlx_model, stack, exact=exact)
-        return [sorted(name for name, m in per.items() if bool(np.asarray(m).ravel()[i if np.size(m) > 1 else 0]))
-                for i in range(n)]
-    from usdsmits.converters.fit import _pick_stack  # noqa: F401  (fallback below when absent)
+def _dropped_rows(masks, n):
+    """Per point, the sorted names of the features whose mask is set there."""
+    rows = [[] for _ in range(n)]
+    for name in sorted(masks):
+        m = np.broadcast_to(np.asarray(masks[name], dtype=bool).ravel(), (n,)) if np.size(masks[name]) in (1, n) \
+            else np.full(n, bool(np.any(masks[name])))
+        for i in np.flatnonzero(m):
+            rows[i].append(name)
+    return rows
 
 
 def _fit_group(jobs, mtlx_model, exact):
@@ -998,23 +999,15 @@ def _fit_group(jobs, mtlx_model, exact):
     for j in jobs:
         j.fitted = {}
     for target in jobs[0].targets:
-        params, union = _fit_target(target, mtlx_model, stack, exact)
+        params, masks = _fit_target(target, mtlx_model, stack, exact, masks=True)
         errors = fit.conversion_errors_batch(stack, params, exact=exact)
-        try:
-            dropped = _dropped_rows(fit, target, mtlx_model, stack, n, union, exact)
-        except ImportError:
-            dropped = None
+        dropped = _dropped_rows(masks, n)
         colors = _color_fields(params)
         model = "UsdPreviewSurface" if target == "preview" else MTLX_MODELS[mtlx_model]
         context = "universal" if target == "preview" else "mtlx"
         for i, j in enumerate(jobs):
             row = _row(params, i, colors)
-            if dropped is None:  # per material: the fit only reports features over all its points
-                one = j.src.graph.to_stack()
-                drop_i = sorted(set(_fit_target(target, mtlx_model, one, exact)[1]))
-            else:
-                drop_i = dropped[i]
-            tr = TargetReport(model=model, context=context, dropped=drop_i,
+            tr = TargetReport(model=model, context=context, dropped=dropped[i],
                               errors={k: float(np.asarray(v).ravel()[i]) for k, v in errors.items()})
             if target == "preview":
                 row["use_specular_workflow"] = int(round(row["use_specular_workflow"]))
