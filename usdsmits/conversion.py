@@ -843,7 +843,7 @@ def _convert_stage(source, output, to, mtlx_model, rep, update, mtlx_dir, progre
 
         with _Sdf.ChangeBlock():
             for job in _progress(jobs, progress, "write"):
-                record = _author_job(stage, layer, job, mtlx_model, version)
+                record = _author_job(stage, layer, job, mtlx_model, version, want_record=bool(mtlx_dir))
                 if record is not None:
                     documents.append(record)
         if mtlx_dir and documents:
@@ -929,7 +929,9 @@ def _batch_key(job):
         return None
     for rec in g.layers:
         for key in ("normal", "diffuse_normal"):
-            if not np.allclose(np.asarray(rec.inputs.get(key, (0.0, 0.0, 1.0)), dtype=np.float64), (0.0, 0.0, 1.0)):
+            n = rec.inputs.get(key, (0.0, 0.0, 1.0))
+            if tuple(float(x) for x in n) != (0.0, 0.0, 1.0) and \
+                    not np.allclose(np.asarray(n, dtype=np.float64), (0.0, 0.0, 1.0)):
                 return None
     return (job.targets, tuple(rec.mode for rec in g.layers), float(g.surface.get("opacity_threshold", 0.0)))
 
@@ -1004,6 +1006,7 @@ def _fit_group(jobs, mtlx_model, exact):
         dropped = _dropped_rows(masks, n)
         colors = _color_fields(params)
         model = "UsdPreviewSurface" if target == "preview" else MTLX_MODELS[mtlx_model]
+        mx_defaults = mio.nodedef_defaults(model) if target != "preview" else {}
         context = "universal" if target == "preview" else "mtlx"
         for i, j in enumerate(jobs):
             row = _row(params, i, colors)
@@ -1013,8 +1016,17 @@ def _fit_group(jobs, mtlx_model, exact):
                 row["use_specular_workflow"] = int(round(row["use_specular_workflow"]))
                 j.fitted[target] = (row, {}, tr)
             else:
-                j.fitted[target] = (dataclasses.replace(params, **row), {}, tr)
-    del mio
+                # only the inputs that differ from the nodedef's defaults are authored
+                j.fitted[target] = ({k: v for k, v in row.items() if not _same_value(v, mx_defaults.get(k))}, {}, tr)
+
+
+def _same_value(a, b, tol=1e-7):
+    if b is None or isinstance(a, str) or isinstance(b, str):
+        return a == b
+    try:
+        return bool(np.allclose(np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64), rtol=0, atol=tol))
+    except (TypeError, ValueError):
+        return False
 
 
 def _fit_jobs(jobs, mtlx_model, baker, exact, progress):
@@ -1040,8 +1052,9 @@ def _fit_jobs(jobs, mtlx_model, baker, exact, progress):
             raise SmitsError(f"<{j.path}>: {exc}") from None
 
 
-def _author_job(stage, layer, job, mtlx_model, version):
-    """Write a job's derived networks and its SmitsConversionAPI; returns its MaterialX record (or None)."""
+def _author_job(stage, layer, job, mtlx_model, version, want_record=False):
+    """Write a job's derived networks and its SmitsConversionAPI; returns its MaterialX record when
+    ``want_record`` (for a .mtlx document), else None."""
     _fit, mio, musd, _pu = _converters()
     mtlx_record = None
     if job.src.context != "smits":
@@ -1052,7 +1065,8 @@ def _author_job(stage, layer, job, mtlx_model, version):
             _author_preview(layer, job.spec_path, consts, textures)
         else:
             musd.author_mtlx_network(layer, job.spec_path, consts, model=mtlx_model, textures=textures or None)
-            mtlx_record = mio.record_from_params(_safe(job.name), consts, textures or None)
+            if want_record:
+                mtlx_record = mio.record_from_params(_safe(job.name), consts, textures or None)
     _apply_conversion_api(layer, job.spec_path, job.mrep, version)
     return mtlx_record
 

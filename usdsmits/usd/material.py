@@ -374,6 +374,9 @@ def _py_value(value, type_name: str):
     return tuple(_py_value(x, type_name) for x in items)
 
 
+_DEFAULTS_CACHE: dict = {}
+
+
 class _Reader:
     def __init__(self, material_prim):
         from pxr import Sdr
@@ -546,6 +549,10 @@ class _Reader:
         return check
 
     def _defaults(self, shader_id):
+        # the Smits nodes' Sdr defaults do not change within a process: read them once per id
+        cached = _DEFAULTS_CACHE.get(shader_id)
+        if cached is not None:
+            return dict(cached)
         node = self.registry.GetShaderNodeByIdentifierAndType(shader_id, SMITS_CONTEXT)
         out = {}
         if node is None:
@@ -553,6 +560,7 @@ class _Reader:
         for name in node.GetShaderInputNames():
             prop = node.GetShaderInput(name)
             out[str(name)] = _py_value(prop.GetDefaultValue(), _sdr_type(prop))
+        _DEFAULTS_CACHE[shader_id] = dict(out)
         return out
 
     def read_layer_inputs(self, prim, defaults) -> dict:
