@@ -25,7 +25,7 @@ def run_convert(args) -> int:
     from usdsmits.conversion import convert
 
     report = convert(args.input, args.output, to=args.to, mtlx_model=args.mtlx_model, report=args.report,
-                     update=args.update, mtlx_dir=args.mtlx_dir, progress=True)
+                     update=args.update, mtlx_dir=args.mtlx_dir, progress=None)
     print(report.summary())
     if args.report:
         print(f"wrote {args.report}", file=sys.stderr)
