@@ -1021,10 +1021,15 @@ def _fit_group(jobs, mtlx_model, exact):
 
 
 def _same_value(a, b, tol=1e-7):
+    """a equals b within ``tol`` (numbers, bools, tuples of numbers, strings); plain Python, it runs per input."""
     if b is None or isinstance(a, str) or isinstance(b, str):
         return a == b
+    ta = a if isinstance(a, (tuple, list)) else (a,)
+    tb = b if isinstance(b, (tuple, list)) else (b,)
+    if len(ta) != len(tb):
+        return False
     try:
-        return bool(np.allclose(np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64), rtol=0, atol=tol))
+        return all(abs(float(x) - float(y)) <= tol for x, y in zip(ta, tb))
     except (TypeError, ValueError):
         return False
 

@@ -532,9 +532,18 @@ class _Reader:
         usd_name, type_name, default, low, high = spec
 
         def check(attr, value):
-            arr = np.asarray(value, dtype=np.float64) if type_name not in ("token", "bool", "string") else None
-            if arr is None:
+            if type_name in ("token", "bool", "string"):
                 return
+            # plain floats and tuples first (most inputs): numpy only when something is off
+            vals = value if isinstance(value, (tuple, list)) else (value,)
+            try:
+                fine = all(math.isfinite(float(v)) and (low is None or float(v) >= low)
+                           and (high is None or not math.isfinite(high) or float(v) <= high) for v in vals)
+            except (TypeError, ValueError):
+                fine = False
+            if fine and type_name != "normal3f":
+                return
+            arr = np.asarray(value, dtype=np.float64)
             if not np.all(np.isfinite(arr)):
                 what = "NaN" if np.any(np.isnan(arr)) else "an infinite value"
                 raise self.error(attr.GetPrim(), attr.GetName(), f"{what} is not allowed")
