@@ -1049,22 +1049,13 @@ def relative_asset_path(asset_resolved_path: str, output_layer_path: str) -> str
     """The asset path to author in the layer at ``output_layer_path`` so that it resolves to
     ``asset_resolved_path``: relative (``./`` or ``../``, forward slashes), package members kept
     as ``pkg.usdz[member]``. Absolute when no relative path exists (another drive) or the output
-    has no path."""
+    has no path (see :func:`usdsmits.output_layer.relative_asset`)."""
+    from usdsmits.output_layer import relative_asset
+
     path = os.fspath(asset_resolved_path)
     if not output_layer_path or not path:
         return path
-    parts = _package_parts(path)
-    outer, inner = (parts[0], f"[{parts[1]}]") if parts else (path, "")
-    if not os.path.isabs(outer):
-        return path  # already relative (or a search path): leave it
-    try:
-        rel = os.path.relpath(outer, os.path.dirname(os.path.abspath(os.fspath(output_layer_path))))
-    except ValueError:
-        return path
-    rel = rel.replace(os.sep, "/")
-    if not rel.startswith("../"):
-        rel = "./" + rel
-    return rel + inner
+    return relative_asset(path, os.path.dirname(os.path.abspath(os.fspath(output_layer_path))))
 
 
 class _Types:

@@ -635,60 +635,36 @@ def _spec_path(prim, layer):
     return Sdf.Path(str(prim.GetPath()))
 
 
-def _clear_children(layer, path, names_or_prefixes):
-    from pxr import Sdf
-
+def _replace_derived(layer, path, kind, author, drop=()):
+    """Author a derived network with ``author()``: the Shader children an earlier conversion marked
+    ``customData usdsmits:derived = kind`` (and the children named in ``drop``) are removed first,
+    and the new Shader children are marked."""
     spec = layer.GetPrimAtPath(path)
-    if spec is None:
-        return
-    for child in list(spec.nameChildren):
-        if any(child.name == n or (n.endswith("*") and child.name.startswith(n[:-1])) for n in names_or_prefixes):
-            del spec.nameChildren[child.name]
-    del Sdf
-
-
-_PREVIEW_NAMES = ("PreviewSurface", "*Texture", "texCoordReader*", "stReader*", "st_*", "Transform2d*")
+    if spec is not None:
+        for child in list(spec.nameChildren):
+            derived = child.typeName == "Shader" and (child.GetInfo("customData") or {}).get("usdsmits:derived") == kind
+            if derived or child.name in drop:
+                del spec.nameChildren[child.name]
+    before = set(spec.nameChildren.keys()) if spec is not None else set()
+    author()
+    for child in layer.GetPrimAtPath(path).nameChildren:
+        if child.name not in before and child.typeName == "Shader":
+            data = dict(child.GetInfo("customData") or {})
+            data["usdsmits:derived"] = kind
+            child.SetInfo("customData", data)
 
 
 def _author_preview(layer, path, consts, textures):
     _fit, _mio, _musd, pu = _converters()
-    from pxr import Sdf
-
-    spec = layer.GetPrimAtPath(path)
-    if spec is not None:
-        # a previous derived preview network of this material
-        if "PreviewSurface" in spec.nameChildren:
-            _clear_children(layer, path, ("PreviewSurface",))
-        for child in list(spec.nameChildren):
-            if child.typeName == "Shader" and child.GetInfo("customData").get("usdsmits:derived") == "preview":
-                del spec.nameChildren[child.name]
-    before = set(spec.nameChildren.keys()) if spec is not None else set()
-    pu.author_preview_network(layer, path, consts, textures)
-    spec = layer.GetPrimAtPath(path)
-    for child in spec.nameChildren:
-        if child.name not in before and child.typeName == "Shader":
-            data = dict(child.GetInfo("customData") or {})
-            data["usdsmits:derived"] = "preview"
-            child.SetInfo("customData", data)
-    del Sdf
+    # author_preview_network refuses an existing child named PreviewSurface: the old one goes
+    _replace_derived(layer, path, "preview", lambda: pu.author_preview_network(layer, path, consts, textures),
+                     drop=("PreviewSurface",))
 
 
 def _author_smits(stage, layer, path, graph):
     from usdsmits.usd.material import write_material
 
-    spec = layer.GetPrimAtPath(path)
-    if spec is not None:
-        for child in list(spec.nameChildren):
-            if child.typeName == "Shader" and (child.GetInfo("customData") or {}).get("usdsmits:derived") == "smits":
-                del spec.nameChildren[child.name]
-    before = set(spec.nameChildren.keys()) if spec is not None else set()
-    write_material(stage, str(path), graph)
-    spec = layer.GetPrimAtPath(path)
-    for child in spec.nameChildren:
-        if child.name not in before and child.typeName == "Shader":
-            data = dict(child.GetInfo("customData") or {})
-            data["usdsmits:derived"] = "smits"
-            child.SetInfo("customData", data)
+    _replace_derived(layer, path, "smits", lambda: write_material(stage, str(path), graph))
 
 
 def _apply_conversion_api(layer, path, mrep: MaterialReport, version: str):
@@ -739,16 +715,9 @@ def _check_args(source, output, to, mtlx_model):
     output = os.fspath(output)
     if not os.path.isfile(source):
         raise SmitsError(f"{source}: no such file")
-    from usdsmits.output_layer import same_file
+    from usdsmits.output_layer import USD_EXTENSIONS, check_output
 
-    if same_file(source, output):
-        raise SmitsError(f"{output}: refusing to write over the input {source}; choose another output path")
-    ext = os.path.splitext(output)[1].lower()
-    if ext not in (".usda", ".usdc", ".usd", ".mtlx"):
-        raise SmitsError(f"{output}: output must be a USD layer (.usda, .usdc, .usd) or a .mtlx document")
-    folder = os.path.dirname(os.path.abspath(output))
-    if not os.path.isdir(folder):
-        raise SmitsError(f"{output}: the output folder {folder} does not exist")
+    check_output(source, output, USD_EXTENSIONS + (".mtlx",), "a USD layer or a .mtlx document")
     return source, output, to
 
 
@@ -839,9 +808,7 @@ def _convert_stage(source, output, to, mtlx_model, rep, update, mtlx_dir, progre
             if isinstance(job, _Job):
                 jobs.append(job)
         _fit_jobs(jobs, mtlx_model, baker, exact, progress)
-        from pxr import Sdf as _Sdf
-
-        with _Sdf.ChangeBlock():
+        with Sdf.ChangeBlock():
             for job in _progress(jobs, progress, "write"):
                 record = _author_job(stage, layer, job, mtlx_model, version, want_record=bool(mtlx_dir))
                 if record is not None:
@@ -852,7 +819,6 @@ def _convert_stage(source, output, to, mtlx_model, rep, update, mtlx_dir, progre
     except BaseException:
         discard_layer(layer)
         raise
-    del Sdf
 
 
 def _open_layer(source):

@@ -27,24 +27,32 @@ def same_file(a: str, b: str) -> bool:
     return os.path.realpath(a) == os.path.realpath(b)
 
 
-def check_output(source: str, output: str):
-    """One-line errors for outputs that would overwrite the input or cannot be written as USD."""
+def check_output(source: str, output: str, extensions=USD_EXTENSIONS, what="a USD layer"):
+    """One-line errors for outputs that would overwrite the input, have another extension than
+    ``extensions``, or lie in a folder that does not exist."""
     if same_file(source, output):
         raise SmitsError(f"{output}: refusing to write over the input {source}; choose another output path")
     ext = os.path.splitext(output)[1].lower()
-    if ext not in USD_EXTENSIONS:
-        raise SmitsError(f"{output}: output must be a USD layer ({', '.join(USD_EXTENSIONS)})")
+    if ext not in extensions:
+        raise SmitsError(f"{output}: output must be {what} ({', '.join(extensions)})")
     folder = os.path.dirname(os.path.abspath(output))
     if not os.path.isdir(folder):
         raise SmitsError(f"{output}: the output folder {folder} does not exist")
 
 
 def relative_asset(resolved: str, out_dir: str) -> str:
-    """``resolved`` (absolute, maybe a ``pkg.usdz[inner]`` path) relative to ``out_dir``, ``./``-anchored
-    so Ar treats it as relative to the layer, not as a search path."""
+    """The asset path that resolves to ``resolved`` from a layer in ``out_dir``: relative, ``./``- or
+    ``../``-anchored so Ar does not take it for a search path, forward slashes, package members kept
+    as ``pkg.usdz[member]``. Paths that are not absolute come back as they are, and so does
+    ``resolved`` when no relative path exists (another drive)."""
     m = _PACKAGE.match(resolved)
     head, tail = (m.group(1), m.group(2)) if m else (resolved, "")
-    rel = os.path.relpath(head, out_dir).replace(os.sep, "/")
+    if not os.path.isabs(head):
+        return resolved
+    try:
+        rel = os.path.relpath(head, out_dir).replace(os.sep, "/")
+    except ValueError:
+        return resolved
     if not rel.startswith("../"):
         rel = "./" + rel
     return rel + tail

@@ -686,18 +686,18 @@ def _asset_for_layer(value: "Asset", layer) -> str:
     wherever the layer is written); absolute paths stay as written."""
     import os
 
+    from usdsmits.output_layer import relative_asset
+
     real = getattr(layer, "realPath", "") if layer is not None else ""
     if not value.resolved or not real or "://" in value.path:
         return value.path
-    head = value.resolved.split("[", 1)[0] if value.resolved.endswith("]") else value.resolved
-    tail = value.resolved[len(head):]
-    if not os.path.isabs(head):
-        return value.path
-    rel = os.path.relpath(head, os.path.dirname(real)).replace(os.sep, "/")
     authored = value.path.split("[", 1)[0]
-    if os.path.isabs(authored) or os.path.normpath(authored) == os.path.normpath(rel):
-        return value.path  # absolute, or already resolves from this layer's folder: keep it as written
-    return (rel if rel.startswith("../") else "./" + rel) + tail
+    if os.path.isabs(authored) or not os.path.isabs(value.resolved.split("[", 1)[0]):
+        return value.path
+    rel = relative_asset(value.resolved, os.path.dirname(real))
+    if os.path.normpath(authored) == os.path.normpath(rel.split("[", 1)[0]):
+        return value.path  # already resolves from this layer's folder: keep it as written
+    return rel
 
 
 def _sdf_value(value, type_name: str, layer=None):
