@@ -153,10 +153,9 @@ class _Baker:
         spec = oiio.ImageSpec(res, res, channels, oiio.HALF if key != "normal" else oiio.FLOAT)
         buf = oiio.ImageBuf(spec)
         buf.set_pixels(oiio.ROI(), np.ascontiguousarray(img))
-        tmp = f"{path}.tmp{os.getpid()}.exr"
-        if not buf.write(tmp):
-            raise SmitsError(f"{path}: cannot write texture: {buf.geterror()}")
-        os.replace(tmp, path)
+        from usdsmits.preview import write_buf
+
+        write_buf(buf, path)
         self.written.append(path)
         return path
 

@@ -172,14 +172,9 @@ def write_sky(path, width=128, height=64):
     spec = oiio.ImageSpec(width, height, 3, oiio.HALF)
     buf = oiio.ImageBuf(spec)
     buf.set_pixels(oiio.ROI(), img)
-    tmp = _tmp(path)
-    try:
-        if not buf.write(tmp):
-            raise SmitsError(f"{path}: cannot write image: {buf.geterror().strip()}")
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    from usdsmits.preview import write_buf
+
+    write_buf(buf, path)
     return path
 
 

@@ -17,7 +17,8 @@ import numpy as np
 import usdsmits as us
 from usdsmits.errors import SmitsError
 
-__all__ = ["render_sphere", "render_graph_sphere", "contact_sheet", "tonemap", "write_images", "KEY_LIGHT"]
+__all__ = ["render_sphere", "render_graph_sphere", "contact_sheet", "tonemap", "write_images", "write_buf",
+           "KEY_LIGHT"]
 
 #: Key light: direction toward the light and irradiance (RGB) on a surface facing it.
 KEY_LIGHT = (np.array([-0.45, 0.55, 0.70]), np.array([3.0, 2.85, 2.6]))
@@ -140,7 +141,7 @@ def write_images(linear, png_path, exr_path=None, labels=None, label_spots=None)
         spec = oiio.ImageSpec(linear.shape[1], linear.shape[0], 3, oiio.HALF)
         buf = oiio.ImageBuf(spec)
         buf.set_pixels(oiio.ROI(), linear.astype(np.float32))
-        _write(buf, exr_path)
+        write_buf(buf, exr_path)
     ldr = tonemap(linear).astype(np.float32)
     spec = oiio.ImageSpec(ldr.shape[1], ldr.shape[0], 3, oiio.UINT8)
     buf = oiio.ImageBuf(spec)
@@ -149,13 +150,23 @@ def write_images(linear, png_path, exr_path=None, labels=None, label_spots=None)
         for text, (x, y) in zip(labels, label_spots):
             # render_text needs a font; without one the sheet is still written, unlabeled
             oiio.ImageBufAlgo.render_text(buf, int(x), int(y), text, 14, "", [0.85, 0.85, 0.85])
-    _write(buf, png_path)
+    write_buf(buf, png_path)
 
 
-def _write(buf, path):
+def write_buf(buf, path):
+    """Write an OpenImageIO ImageBuf to ``path`` atomically: a hidden temporary file beside it, then a
+    rename (the temporary is removed if anything fails). One-line SmitsError when it cannot."""
     import os
 
-    tmp = f"{path}.tmp{os.getpid()}{os.path.splitext(path)[1]}"
-    if not buf.write(tmp):
-        raise SmitsError(f"{path}: cannot write image: {buf.geterror()}")
-    os.replace(tmp, path)
+    folder, base = os.path.split(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        raise SmitsError(f"{path}: output folder {folder} does not exist")
+    tmp = os.path.join(folder, f".{base}.tmp{os.getpid()}{os.path.splitext(base)[1]}")
+    try:
+        if not buf.write(tmp):
+            raise SmitsError(f"{path}: cannot write image: {buf.geterror().strip()}")
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+

@@ -61,23 +61,10 @@ class Film:
         }
 
 
-def _tmp_path(path):
-    folder, base = os.path.split(os.path.abspath(path))
-    if not os.path.isdir(folder):
-        raise SmitsError(f"{path}: output folder {folder} does not exist")
-    ext = os.path.splitext(base)[1]
-    return os.path.join(folder, f".{base}.tmp{os.getpid()}{ext}")
-
-
 def _write_buf(buf, path):
-    tmp = _tmp_path(path)
-    try:
-        if not buf.write(tmp):
-            raise SmitsError(f"{path}: cannot write image: {buf.geterror().strip()}")
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    from usdsmits.preview import write_buf
+
+    write_buf(buf, path)
 
 
 def write_exr(path, aovs: dict):
