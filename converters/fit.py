@@ -1494,7 +1494,10 @@ def _mx_fit(src, model_name):
         # Schlick(1/7), F90 = 1). Match F90 = sw, F0 = sw·base_color and the Smits Schlick at μ̄ = 1/7
         # (Hoffman's definition of the tint)
         tb = (6.0 / 7.0) ** 5
-        msw = np.clip(f90.max(1), 1e-6, None)
+        # F90 = specular_weight ≥ F0 = specular_weight·base_color: a base highlight darker at grazing
+        # than at normal incidence (a metal under a coat, whose collapse already took the coat's
+        # grazing reflection out of C∥) keeps its F0 and gets the drop through the F82 tint
+        msw = np.clip(np.maximum(f90.max(1), f0.max(1)), 1e-6, None)
         mf0 = np.clip(f0 / msw[:, None], 0, 1)
         want = f0 + (f90 - f0) * tb
         mtint = np.clip(want / np.maximum(msw[:, None] * (mf0 + (1 - mf0) * tb), 1e-9), 0, 1)
@@ -1511,7 +1514,7 @@ def _mx_fit(src, model_name):
         spec_color = np.where((m >= 0.5)[:, None], mtint, spec_color)
     out = dict(m=m, base_color=base_color, rough=rough, eta=eta_d, sw=np.where(m >= 0.5, sw_lum / np.maximum(m, 1e-6)
                * 0 + sw_lum, 1.0), spec_color=spec_color, cw=cw, coat_ior=coat_ior, gc=np.clip(gc, 0, 1), f90=f90,
-               use_coat=use_coat)
+               f0=f0, use_coat=use_coat)
     _common_dropped(desc, sc, dropped, has_transmission=True, has_thin=True)
     dropped.flag("highlight_lobes", res > COAT_SPLIT)
     if model_name == "none":
@@ -1537,7 +1540,7 @@ def smits_to_openpbr(src, masks=False):
     metal = q["m"] >= 0.5
     out = OpenPBRParams(
         base_weight=1.0, base_color=np.clip(q["base_color"], 0, 1), base_metalness=q["m"],
-        specular_weight=np.where(metal, np.clip(q["f90"].max(1), 0, None), 1.0),
+        specular_weight=np.where(metal, np.clip(np.maximum(q["f90"].max(1), q["f0"].max(1)), 0, None), 1.0),
         specular_color=q["spec_color"], specular_roughness=np.clip(rs, 0, 1), specular_ior=s_ior,
         transmission_weight=np.clip(sc["transmission"], 0, 1), transmission_color=np.clip(sc["transmission_color"], 0, 1),
         coat_weight=cw, coat_color=np.clip(sc["coat_color"], 0, 1), coat_roughness=rc, coat_ior=q["coat_ior"],
@@ -1715,6 +1718,13 @@ def _smits_layer(family, g, f0, f90, diffuse_target, tmu_fn, coat=None):
     table constants); ``coat``: optional (gc, cw, cf0_ratio) for a second, sharp white lobe.
     """
     P = g.shape[0]
+    # a Smits layer has C⊥ = color·C∥ with color ≤ 1, so F90 ≥ F0; a target darker at grazing than
+    # at normal incidence (an OpenPBR metal whose F82 tint drops below F0) gets the flat pair with
+    # the same cosine-weighted mean, F0 + (F90 − F0)/21
+    lo = f90 < f0
+    if np.any(lo):
+        flat = f0 + (f90 - f0) * _ET
+        f0, f90 = np.where(lo, flat, f0), np.where(lo, flat, f90)
     # dielectrics rougher than a 120° Smits cone fits come back at that cone's roughness: keep the
     # highlight's energy (metals go through _lambert_split below)
     ratio0 = f0 / np.maximum(f90, 1e-9)
@@ -1764,7 +1774,15 @@ def _smits_layer(family, g, f0, f90, diffuse_target, tmu_fn, coat=None):
         cr_scale = cw / np.maximum((1 - r) * w * kc, 1e-9)
         base_ratio = np.where(metal, 1.0, np.clip(_lum(ratio), 1e-6, None))
         refl_scale = np.where(on, cr_scale, refl_scale)
-        refl_tint = np.where(on[:, None], np.ones((P, 3)) * np.where(metal, 1.0, 1.0)[:, None], refl_tint)
+        refl_tint = np.where(on[:, None], np.ones((P, 3)), refl_tint)
+        # a metal layer shares its metal ratio (color) with the coat lobe, so the coat cannot keep
+        # its dielectric Fresnel curve: it gets the coat's cosine-weighted mean reflectance
+        # F0c + (1 − F0c)/21 instead (the tint divides the layer's own Schlick mean back out)
+        cf0 = np.full(P, 0.04) if cratio is None else np.broadcast_to(np.asarray(cratio, np.float64), (P,))
+        mean_c = cf0 + (1 - cf0) * _ET
+        fgs0 = np.broadcast_to(np.asarray(1.0), (P,))
+        metal_mean = np.clip(ratio, 0, 1) * (1 - _ET) + fgs0[:, None] * _ET
+        refl_tint = np.where((on & metal)[:, None], mean_c[:, None] / np.maximum(metal_mean, 1e-6), refl_tint)
         del base_ratio
     # diffuse: Smits (C⊥d, C∥d) = ds·color·((1−r)(1−C⊥d)², r); the forward map returns a⊥C⊥ + a∥C∥ (/ norm)
     c_perp_d = np.where(metal, 1.0, np.clip(K.DIELECTRIC_REFLECTANCE * fns, 0, 1))
@@ -1897,7 +1915,7 @@ def openpbr_to_smits(params):
         dropped.add("coat_darkening")
     if np.any(np.abs(qd["coat_color"] - 1) > 1e-3):
         dropped.add("coat_tint")
-    coat = (qd["coat_roughness"], cw * 1.0, None)
+    coat = (qd["coat_roughness"], cw * 1.0, mf.ior_to_f0(qd["coat_ior"]))
     qq = dict(g=np.clip(rough, 0, 1), f0=f0, f90=f90, diffuse=diffuse)
     return _mx_to_smits(qq, "mx", tmu, coat, dropped, qd["emission_luminance"][:, None] * qd["emission_color"],
                         qd["geometry_opacity"],
@@ -1942,7 +1960,7 @@ def standard_surface_to_smits(params):
         dropped.add("diffuse_roughness")
     if np.any(qd["coat_affect_color"] > 0) or np.any(np.abs(qd["coat_color"] - 1) > 1e-3):
         dropped.add("coat_tint")
-    coat = (qd["coat_roughness"], cw * 1.0, None)
+    coat = (qd["coat_roughness"], cw * 1.0, mf.ior_to_f0(qd["coat_IOR"]))
     qq = dict(g=np.clip(rough, 0, 1), f0=f0, f90=f90, diffuse=diffuse)
     return _mx_to_smits(qq, "mx", tmu, coat, dropped, qd["emission"][:, None] * qd["emission_color"],
                         np.clip(qd["opacity"] @ np.array([0.2126, 0.7152, 0.0722]), 0, 1),

@@ -298,3 +298,27 @@ def test_points_fit_as_they_would_alone_and_masks_name_each_points_drops(directi
         for field in ("roughness", "specular_roughness", "base_color", "diffuse_color"):
             if hasattr(one, field):
                 assert np.allclose(np.asarray(getattr(both, field))[i], np.asarray(getattr(one, field)).ravel())
+
+
+@pytest.mark.parametrize("roughness", [0.25, 0.5])
+def test_lacquered_metal_keeps_its_highlight_through_openpbr(roughness):
+    """A clear coat over copper collapses to a base highlight darker at grazing than at normal
+    incidence (the coat took its grazing reflection out of C∥): the OpenPBR fit keeps the metal's
+    F0 (specular_weight ≥ max F0, not F90 → 0), and the one-layer Smits network made from that
+    OpenPBR keeps the copper tint and a coat of the lacquer's mean reflectance, not a white mirror."""
+    copper = SmitsParams(color=(0.955, 0.637, 0.538), roughness=roughness, metallic=1.0)
+    lacquer = SmitsParams(color=(1, 1, 1), roughness=0.0, transmission=1.0)
+    src = Stack([Layer(copper), Layer(lacquer, mode="coat")])
+    opbr, _ = F.smits_to_openpbr(src)
+    assert float(np.asarray(opbr.specular_weight).ravel()[0]) > 0.6
+    assert np.asarray(opbr.base_color).ravel()[1] < 0.8      # copper, not white
+    e = F.conversion_errors(src, opbr, exact=False)
+    assert e["bsdf_rel_l1"] < 0.45 and e["albedo_rmse"] < 0.2, e
+    back, _ = F.openpbr_to_smits(opbr)
+    e = F.conversion_errors(src, back, exact=False)
+    assert e["bsdf_rel_l1"] < 0.7 and e["albedo_rmse"] < 0.35, e
+    import usdsmits as us
+    wo = np.array([[0.0, 0.0, 1.0]])
+    a_src, _ = us.albedo(src.collapse(), wo, samples=4096)
+    a_back, _ = us.albedo(back.collapse(), wo, samples=4096)
+    assert np.allclose(a_back, a_src, rtol=0.12, atol=0.01), (a_back, a_src)
