@@ -1037,21 +1037,65 @@ def _interp_idx(x, axis):
     return i, f
 
 
+@_nb.njit(cache=True, nogil=True)
+def _nb_axis(x, axis):
+    """(index, fraction) of ``x`` on the increasing ``axis`` (as :func:`_interp_idx`)."""
+    n = axis.shape[0]
+    if x < axis[0]:
+        x = axis[0]
+    if x > axis[n - 1]:
+        x = axis[n - 1]
+    lo, hi = 0, n                      # searchsorted(axis, x, 'left')
+    while lo < hi:
+        mid = (lo + hi) >> 1
+        if axis[mid] < x:
+            lo = mid + 1
+        else:
+            hi = mid
+    i = min(max(lo - 1, 0), n - 2)
+    return i, (x - axis[i]) / (axis[i + 1] - axis[i])
+
+
+@_nb.njit(cache=True, nogil=True)
+def _nb_merge_lookup(tab, lc, shares, cmin, cmax, cs, cb, sh, out):
+    for p in range(cs.shape[0]):
+        i, fi = _nb_axis(math.log(min(max(cs[p], cmin), cmax)), lc)
+        j, fj = _nb_axis(math.log(min(max(cb[p], cmin), cmax)), lc)
+        k, fk = _nb_axis(sh[p], shares)
+        a0 = a1 = a2 = 0.0
+        for di in range(2):
+            wi_ = fi if di else 1.0 - fi
+            for dj in range(2):
+                wj = fj if dj else 1.0 - fj
+                for dk in range(2):
+                    w = wi_ * wj * (fk if dk else 1.0 - fk)
+                    a0 += w * tab[i + di, j + dj, k + dk, 0]
+                    a1 += w * tab[i + di, j + dj, k + dk, 1]
+                    a2 += w * tab[i + di, j + dj, k + dk, 2]
+        out[p, 0] = a0
+        out[p, 1] = a1
+        out[p, 2] = a2
+
+
 def merge_lookup(family, c_sharp, c_broad, share):
-    """(roughness, gain, residual) of the best single target lobe for two white Smits lobes."""
+    """(roughness, gain, residual) of the best single target lobe for two white Smits lobes
+    (trilinear in ln cone × ln cone × share on the ``merge_<family>`` table)."""
     T = load_tables()
-    tab = T[f"merge_{family}"]
-    lc = np.log(T["cones"])
-    i, fi = _interp_idx(np.log(np.clip(c_sharp, T["cones"][0], T["cones"][-1])), lc)
-    j, fj = _interp_idx(np.log(np.clip(c_broad, T["cones"][0], T["cones"][-1])), lc)
-    k, fk = _interp_idx(np.asarray(share, dtype=np.float64), T["shares"])
-    out = 0.0
-    for di, wi_ in ((0, 1 - fi), (1, fi)):
-        for dj, wj in ((0, 1 - fj), (1, fj)):
-            for dk, wk in ((0, 1 - fk), (1, fk)):
-                out = out + (wi_ * wj * wk)[..., None] * tab[i + di, j + dj, k + dk]
-    # roughness interpolates in log space
+    cs, cb, sh = np.broadcast_arrays(np.asarray(c_sharp, dtype=np.float64), np.asarray(c_broad, dtype=np.float64),
+                                     np.asarray(share, dtype=np.float64))
+    shape = cs.shape
+    out = np.empty((cs.size, 3))
+    cones = T["cones"]
+    _nb_merge_lookup(T[f"merge_{family}"], _log_cones(), T["shares"], float(cones[0]), float(cones[-1]),
+                     np.ascontiguousarray(cs).ravel(), np.ascontiguousarray(cb).ravel(),
+                     np.ascontiguousarray(sh).ravel(), out)
+    out = out.reshape(shape + (3,))
     return out[..., 0], out[..., 1], out[..., 2]
+
+
+@lru_cache(maxsize=1)
+def _log_cones():
+    return np.ascontiguousarray(np.log(load_tables()["cones"]))
 
 
 def single_lookup(family, cone):
@@ -1118,6 +1162,12 @@ def cone_for_roughness(family, roughness):
 # ----------------------------------------------------------------------------- Smits side
 
 
+def collapsed(src):
+    """The float64 :class:`LobeSet` the fits use for ``src`` (pass it as ``lobes=`` to fit one source
+    to several targets with a single collapse)."""
+    return _collapse(src)
+
+
 def _collapse(src):
     if isinstance(src, LobeSet):
         return src.astype(np.float64) if src.dtype != np.float64 else src
@@ -1142,9 +1192,10 @@ def _lum(c):
     return np.asarray(c, dtype=np.float64) @ np.asarray(K.LUMINANCE_REC709)
 
 
-def _descriptors(src):
-    """Front reflected lobes of the collapsed source, per point."""
-    ls = _collapse(src)
+def _descriptors(src, lobes=None):
+    """Front reflected lobes of the collapsed source (or of ``lobes``, its collapse made once by the
+    caller), per point."""
+    ls = _collapse(src) if lobes is None else _collapse(lobes)
     P = ls.n_points
     z3 = np.zeros((P, 3))
 
@@ -1334,13 +1385,15 @@ def _schlick_fit_error(a, b, a2, b2):
     return da * da * (1 - 2 * _ET + _ET2) + 2 * da * db * (_ET - _ET2) + db * db * _ET2
 
 
-def smits_to_preview(src, exact=True, masks=False):
+def smits_to_preview(src, exact=True, masks=False, lobes=None):
     """Fitted UsdPreviewSurface parameters (N points) and the dropped features.
 
-    ``exact``: fit Storm's shader (default) or the textbook model (family ``ggx``).
+    ``exact``: fit Storm's shader (default) or the textbook model (family ``ggx``). ``lobes``: the
+    float64 collapse of ``src`` (:func:`collapsed`) when the caller fits one source to several
+    targets and collapses it once.
     """
     family = "storm" if exact else "ggx"
-    desc = _descriptors(src)
+    desc = _descriptors(src, lobes)
     P = desc["P"]
     sc = _stack_scalars(src, P)
     dropped = _Dropped()
@@ -1443,9 +1496,9 @@ def _ms_scale(f0, f90, g, forward):
     return np.where(fa > 1e-9, fb / np.maximum(fa, 1e-12), 1.0)
 
 
-def _mx_fit(src, model_name):
+def _mx_fit(src, model_name, lobes=None):
     """Shared OpenPBR / Standard Surface fit: a dict of target fields and the dropped set."""
-    desc = _descriptors(src)
+    desc = _descriptors(src, lobes)
     P = desc["P"]
     sc = _stack_scalars(src, P)
     dropped = _Dropped()
@@ -1467,7 +1520,7 @@ def _mx_fit(src, model_name):
     coat_ior = np.where(use_coat, mf.f0_to_ior(cratio), 1.5)
     gc = np.where(use_coat, gc, 0.1)
     # the coat takes 1 − cw·E_c(μo) from everything below: undo its average on the base colors
-    Ec = np.stack([mf.diel_albedo(np.full(P, mu), np.clip(gc, 0, 1), coat_ior) for mu in _GLMU], 1)
+    Ec = mf.diel_albedo_nodes(_GLMU, np.broadcast_to(np.clip(gc, 0, 1), (P,)), coat_ior)
     coat_t = 1 - cw[:, None] * Ec  # (P, nmu)
     coat_avg = 2 * (coat_t * _GLMU) @ _GLW
     f0 = f0 / coat_avg[:, None]
@@ -1480,7 +1533,7 @@ def _mx_fit(src, model_name):
     eta_d = mf.f0_to_ior(np.where(m >= 0.5, 0.04, diel_ratio))
     rough = np.clip(g, 0.0, 1.0)
     # diffuse under the dielectric specular (albedo scaling 1 − w·E(μo)) and the coat
-    E = np.stack([mf.diel_albedo(np.full(P, mu), rough, eta_d) for mu in _GLMU], 1)
+    E = mf.diel_albedo_nodes(_GLMU, np.broadcast_to(rough, (P,)), eta_d)
     spec_w = np.clip(np.where(m >= 0.5, 1.0, _lum(f90)), 0, 1) if model_name == "ss" else 1.0
     tmu = (1 - np.asarray(spec_w)[..., None] * E if model_name == "ss" else 1 - E) * coat_t
     a1, a2 = _diffuse_coeffs(tmu)
@@ -1522,9 +1575,9 @@ def _mx_fit(src, model_name):
     return desc, sc, out, dropped
 
 
-def smits_to_openpbr(src, masks=False):
+def smits_to_openpbr(src, masks=False, lobes=None):
     """Fitted OpenPBR Surface parameters (N points) and the dropped features."""
-    desc, sc, q, dropped = _mx_fit(src, "openpbr")
+    desc, sc, q, dropped = _mx_fit(src, "openpbr", lobes)
     P = desc["P"]
     cw = q["cw"]
     # base roughness widened by the coat: r_eff = mix(r, (2 rc⁴ + r⁴)^¼, cw) → invert
@@ -1550,9 +1603,9 @@ def smits_to_openpbr(src, masks=False):
     return out, (dropped.masks if masks else dropped.names())
 
 
-def smits_to_standard_surface(src, masks=False):
+def smits_to_standard_surface(src, masks=False, lobes=None):
     """Fitted Standard Surface parameters (N points) and the dropped features."""
-    desc, sc, q, dropped = _mx_fit(src, "ss")
+    desc, sc, q, dropped = _mx_fit(src, "ss", lobes)
     metal = q["m"] >= 0.5
     f90 = q["f90"]
     out = StandardSurfaceParams(
@@ -1881,7 +1934,7 @@ def openpbr_to_smits(params):
     bc = qd["base_weight"][:, None] * qd["base_color"]
     cw = qd["coat_weight"]
     # the coat's average transmission, as the forward fit divides it out
-    Ec = np.stack([mf.diel_albedo(np.full(P, mu), qd["coat_roughness"], qd["coat_ior"]) for mu in _GLMU], 1)
+    Ec = mf.diel_albedo_nodes(_GLMU, np.broadcast_to(qd["coat_roughness"], (P,)), qd["coat_ior"])
     coat_t = 1 - cw[:, None] * Ec
     coat_avg = 2 * (coat_t * _GLMU) @ _GLW
     f0_d = mf.ior_to_f0(qd["eta"])
@@ -1898,7 +1951,7 @@ def openpbr_to_smits(params):
     f0 = f0 * coat_avg[:, None]
     f90 = f90 * coat_avg[:, None]
     rough = qd["r_spec"]
-    E = np.stack([mf.diel_albedo(np.full(P, mu), rough, np.where(is_metal, 1.5, qd["eta"])) for mu in _GLMU], 1)
+    E = mf.diel_albedo_nodes(_GLMU, np.broadcast_to(rough, (P,)), np.where(is_metal, 1.5, qd["eta"]))
     tm = (1 - E) * coat_t
 
     def tmu(_f0):
@@ -1932,7 +1985,7 @@ def standard_surface_to_smits(params):
     metal = qd["metalness"]
     bc = qd["base"][:, None] * qd["base_color"]
     cw = qd["coat"]
-    Ec = np.stack([mf.diel_albedo(np.full(P, mu), qd["coat_roughness"], qd["coat_IOR"]) for mu in _GLMU], 1)
+    Ec = mf.diel_albedo_nodes(_GLMU, np.broadcast_to(qd["coat_roughness"], (P,)), qd["coat_IOR"])
     coat_t = 1 - cw[:, None] * Ec
     coat_avg = 2 * (coat_t * _GLMU) @ _GLW
     is_metal = metal >= 0.5
@@ -1945,7 +1998,7 @@ def standard_surface_to_smits(params):
     f0 = f0 * coat_avg[:, None]
     f90 = f90 * coat_avg[:, None]
     rough = qd["r_main"]
-    E = np.stack([mf.diel_albedo(np.full(P, mu), rough, qd["eta"]) for mu in _GLMU], 1)
+    E = mf.diel_albedo_nodes(_GLMU, np.broadcast_to(rough, (P,)), qd["eta"])
     tm = (1 - sw[:, None] * E) * coat_t
 
     def tmu(_f0):

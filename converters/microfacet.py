@@ -17,6 +17,9 @@ from __future__ import annotations
 
 from functools import lru_cache
 
+import math
+
+import numba as _nb
 import numpy as np
 
 ALPHA_MIN = 1e-4
@@ -325,6 +328,69 @@ def _tables():
     return out.reshape(_MU.size, _R.size, _SF0.size)
 
 
+@lru_cache(maxsize=1)
+def _avg_table():
+    """A_j = 2∫E(μ, r_j)μ dμ (32-point Gauss–Legendre in μ) per roughness node: E is bilinear in
+    (μ, r) on the table, so the average is exactly linear in r between nodes."""
+    T = _tables()[:, :, -1]
+    i, fi = _lerp_idx(_GL_MU, _MU)
+    e = (1 - fi)[:, None] * T[i] + fi[:, None] * T[i + 1]           # (n_gl, n_r)
+    return 2.0 * np.sum(e * (_GL_MU * _GL_W)[:, None], axis=0)
+
+
+@_nb.njit(cache=True, nogil=True)
+def _nb_lerp(x, lo, hi, n):
+    """(index, fraction) of ``x`` on the uniform axis of ``n`` nodes from ``lo`` to ``hi``."""
+    if x < lo:
+        x = lo
+    if x > hi:
+        x = hi
+    f = (x - lo) / ((hi - lo) / (n - 1))
+    i = int(math.floor(f))
+    if i > n - 2:
+        i = n - 2
+    if i < 0:
+        i = 0
+    return i, f - i
+
+
+@_nb.njit(cache=True, nogil=True)
+def _nb_diel_albedo(T, mu, rough, eta, out):
+    """out[p, q] = diel_albedo(mu[q], rough[p], eta[p]) (trilinear on the uniform-axis table)."""
+    nm, nr, ns = T.shape
+    for p in range(rough.shape[0]):
+        e = eta[p]
+        if e < 1.0:
+            e = 1.0 / max(e, 1e-6)
+        sf0 = math.sqrt(((e - 1.0) / (e + 1.0)) ** 2)
+        s_hi = (ns - 2) / (ns - 1)
+        if sf0 > s_hi:
+            sf0 = s_hi
+        j, fj = _nb_lerp(rough[p], 0.0, 1.0, nr)
+        k, fk = _nb_lerp(sf0, 0.0, 1.0, ns)
+        for q in range(mu.shape[0]):
+            i, fi = _nb_lerp(abs(mu[q]), 0.0, 1.0, nm)
+            acc = 0.0
+            for di in range(2):
+                wi_ = fi if di else 1.0 - fi
+                for dj in range(2):
+                    wj = fj if dj else 1.0 - fj
+                    for dk in range(2):
+                        wk = fk if dk else 1.0 - fk
+                        acc += wi_ * wj * wk * T[i + di, j + dj, k + dk]
+            out[p, q] = acc
+
+
+def diel_albedo_nodes(mu_nodes, roughness, eta):
+    """(N, len(mu_nodes)): :func:`diel_albedo` at each view cosine of ``mu_nodes`` for N points of
+    ``roughness`` and ``eta`` (one compiled pass instead of one numpy pass per node)."""
+    r = np.ascontiguousarray(np.asarray(roughness, dtype=np.float64).ravel())
+    e = np.ascontiguousarray(np.broadcast_to(np.asarray(eta, dtype=np.float64).ravel(), r.shape))
+    out = np.empty((r.size, len(mu_nodes)))
+    _nb_diel_albedo(_tables(), np.ascontiguousarray(mu_nodes, dtype=np.float64), r, e, out)
+    return out
+
+
 def _lerp_idx(x, axis):
     x = np.clip(x, axis[0], axis[-1])
     step = axis[1] - axis[0]
@@ -366,10 +432,11 @@ _GL_W = 0.5 * _GL_W
 
 
 def ggx_albedo_avg(roughness):
-    """Cosine-weighted hemispherical average 2∫E(μ)μ dμ, (N,)."""
-    r = np.asarray(roughness, dtype=np.float64)
-    e = ggx_albedo_white(np.broadcast_to(_GL_MU, (r.size, _GL_MU.size)), r[:, None])
-    return 2.0 * np.sum(e * _GL_MU * _GL_W, axis=1)
+    """Cosine-weighted hemispherical average 2∫E(μ)μ dμ, (N,) (32-point Gauss–Legendre in μ of the
+    bilinear table, which is linear in roughness between the table's nodes: see :func:`_avg_table`)."""
+    r = np.asarray(roughness, dtype=np.float64).ravel()
+    A = _avg_table()
+    return np.interp(np.clip(r, _R[0], _R[-1]), _R, A)
 
 
 def fresnel_avg(fresnel_of_mu, n):

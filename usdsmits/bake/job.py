@@ -598,8 +598,23 @@ def bake(source, outdir, *, prim=None, settings: BakeSettings | None = None, til
     left = sum(_tile_range(job.total, k, n)[1] - _tile_range(job.total, k, n)[0] for k in todo)
     bar = _bar(left, progress, "bake")
     try:
-        for k in todo:
-            _compute_tile(job, k, n, box, bar.update if bar else None)
+        traced = "lighting" in settings.products or "ao" in settings.products
+        workers = min(max(1, int(threads)), len(todo))
+        if traced or workers <= 1:
+            # the tracer runs its own threads
+            for k in todo:
+                _compute_tile(job, k, n, box, bar.update if bar else None)
+        else:
+            # material only: tiles are pointwise and land in their own files, so ``threads``
+            # tiles run at once (numpy and the numba kernels release the GIL)
+            from concurrent.futures import ThreadPoolExecutor
+
+            from usdsmits.bake.products import material_sources
+
+            box["sources"] = material_sources(job.scene, job.stage)
+            with ThreadPoolExecutor(workers) as pool:
+                for f in [pool.submit(_compute_tile, job, k, n, box, bar.update if bar else None) for k in todo]:
+                    f.result()
     finally:
         if bar is not None:
             bar.close()

@@ -318,8 +318,9 @@ def material_products(sources, material_index, st, position, width, height, supe
             sel = sel_all[b0:b0 + EVAL_BLOCK]
             stack, normal, sigma2 = _material_block(sources[mi], st[sel], position[sel], width, height, supersample)
             m = len(sel)
-            prev, _ = fit.smits_to_preview(stack, exact=False)
-            opbr, _ = fit.smits_to_openpbr(stack)
+            lobes = fit.collapsed(stack)
+            prev, _ = fit.smits_to_preview(stack, exact=False, lobes=lobes)
+            opbr, _ = fit.smits_to_openpbr(stack, lobes=lobes)
             smits, _ = fit.openpbr_to_smits(opbr)
             part: dict[str, np.ndarray] = {}
             sparts: dict[str, str] = {}
