@@ -1506,7 +1506,7 @@ def _mx_fit(src, model_name, lobes=None):
     m = _metal_share(desc, sc, f0, f90)
     Dp, Dq = desc["D"]
     # a metal target has no diffuse: a metal-like highlight takes the Smits Lambertian part along
-    lamw = (m >= 0.5) & (_lum(f0) > 0.25 * _lum(f90))
+    lamw = (m >= 0.5)
     gL, f0L, f90L, merged = _lambert_merge("mx", g, f0, f90, np.where(lamw[:, None], Dq, 0.0))
     g, f0, f90 = gL, f0L, f90L
     Dq = np.where(merged[:, None], 0.0, Dq)
