@@ -1581,15 +1581,20 @@ def smits_to_openpbr(src, masks=False, lobes=None):
     P = desc["P"]
     cw = q["cw"]
     # base roughness widened by the coat: r_eff = mix(r, (2 rc⁴ + r⁴)^¼, cw) → invert
+    # (both inversions only where there is a coat)
+    on = np.flatnonzero(cw > 0)
     rc = q["gc"]
-    r_eff = q["rough"]
-    widen = lambda r: r + (np.minimum(1, 2 * rc ** 4 + r ** 4) ** 0.25 - r) * cw  # noqa: E731
-    rs = np.where(cw > 0, _invert_monotone(widen, r_eff, 0.0, 1.0), r_eff)
+    rco, cwo = np.broadcast_to(rc, (P,))[on], cw[on]
+    r_eff = np.broadcast_to(q["rough"], (P,))
+    widen = lambda r: r + (np.minimum(1, 2 * rco ** 4 + r ** 4) ** 0.25 - r) * cwo  # noqa: E731
+    rs = np.array(r_eff, dtype=np.float64)
+    rs[on] = _invert_monotone(widen, r_eff[on], 0.0, 1.0)
     # specular IOR is made relative to the coat: η = mix(s, max(s/c, c/s), cw) → invert for s
-    c = q["coat_ior"]
-    rel = lambda s: s + (np.maximum(s / c, c / s) - s) * cw  # noqa: E731
-    target_eta = np.maximum(q["eta"], 1.0001)
-    s_ior = np.where(cw > 0, _invert_monotone(rel, target_eta, np.maximum(c, 1.0001), 6.0), target_eta)
+    c = np.broadcast_to(q["coat_ior"], (P,))[on]
+    rel = lambda s: s + (np.maximum(s / c, c / s) - s) * cwo  # noqa: E731
+    target_eta = np.maximum(np.broadcast_to(q["eta"], (P,)), 1.0001)
+    s_ior = np.array(target_eta, dtype=np.float64)
+    s_ior[on] = _invert_monotone(rel, target_eta[on], np.maximum(c, 1.0001), 6.0)
     metal = q["m"] >= 0.5
     out = OpenPBRParams(
         base_weight=1.0, base_color=np.clip(q["base_color"], 0, 1), base_metalness=q["m"],
@@ -1646,6 +1651,165 @@ def _copy_fields(src):
             rough = a * b["roughness"] + (1 - a) * rough
             metal = a * b["metallic"] + (1 - a) * metal
     return np.clip(color, 0, 1), rough, metal, coat_w, coat_r, st
+
+
+def smits_to_single_layer(src, lobes=None):
+    """One Smits layer (a one-layer :class:`usdsmits.Stack`, N points) with the reflected look of
+    the collapsed source, fitted in the Smits lobe space itself, and the dropped features.
+
+    A one-layer Smits material has the shape of a collapsed stack with one slot per category
+    (diffuse, specular, reflection), so no target model sits between the two: the collapse's two
+    specular slots and two reflection slots merge into one each (:func:`usdsmits.model.layering.
+    merge_lobes`: colors add, cones blend by energy), and the layer's inputs are solved from those
+    lobes by inverting :func:`usdsmits.model.lobes.layer_lobes`:
+
+    * both highlights share one Fresnel ratio C⊥/C∥ per channel (the layer's ``c_perp_s`` over
+      ``fresnel_grazing_scale``): the energy-weighted one of the two lobes, with
+      ``fresnel_grazing_scale`` = min(1, 1 / max ratio) where a coat made C∥ < C⊥; a metal
+      (presence-weighted ``metallic`` ≥ 0.5; for a bare LobeSet, a ratio whose luminance is above
+      0.25) gets ``color`` = the ratio, a dielectric ``fresnel_normal_scale`` from its luminance;
+    * each highlight keeps its cosine-weighted mean color (C⊥ + (C∥ − C⊥)/21) through
+      ``specular_scale``·``specular_tint`` / ``reflection_scale``·``reflection_tint`` and its cone
+      through ``specular_size`` / ``reflection_size``;
+    * ρ: a dielectric's from the diffuse lobe's ∥/⊥ split (r = ρ² is its Lambertian share), kept in
+      [0.11, 0.495] when both highlights carry energy (both lobe weights non-zero), ≥ 0.11 with a
+      specular lobe, ≤ 0.495 with a reflection lobe, ≤ ``RHO_MAX``; the diffuse keeps its mean color
+      through ``color``·``diffuse_scale`` (a metal's diffuse takes the metal's color: dropped as
+      ``diffuse_under_metal`` where it differed).
+
+    A single-layer isotropic source without transmission comes back exactly (to float round-off).
+    Points with transmitted light go through :func:`smits_to_openpbr` and :func:`openpbr_to_smits`
+    (one layer with transmission); anisotropy and tilted normals are dropped as in the other fits.
+    """
+    from usdsmits.model.layering import _expand, merge_lobes
+
+    desc = _descriptors(src, lobes)
+    ls = desc["lobeset"]
+    P = desc["P"]
+    dropped = _Dropped()
+    sc = _stack_scalars(src, P)
+    _common_dropped(desc, sc, dropped, has_transmission=True, has_thin=True)
+    z3 = np.zeros((P, 3))
+
+    def merged(cat, slots):
+        got = [_expand(ls.lobes[k], P) for k in slots if k in ls.lobes]
+        if not got:
+            return z3, z3, np.ones(P)
+        cur = got[0]
+        for nxt in got[1:]:
+            cur = merge_lobes(cur, nxt, cat, P)
+        cone = K.exponent_to_cone(np.sqrt(cur.p_t * cur.p_b))
+        return np.asarray(cur.cperp, np.float64), np.asarray(cur.cpar, np.float64), np.broadcast_to(cone, (P,))
+
+    Sp, Sq, cone_s = merged("S", LY.SPECULAR)
+    Rp, Rq, cone_r = merged("R", LY.REFLECTION)
+    Dp, Dq = desc["D"]
+    Es = Sp + (Sq - Sp) * _ET             # cosine-weighted mean colors of the highlights
+    Er = Rp + (Rq - Rp) * _ET
+    es, er = _lum(Es), _lum(Er)
+    has_s, has_r = es > 1e-7, er > 1e-7
+    # the shared Fresnel ratio C⊥/C∥ per channel
+    num, den = Sp + Rp, Sq + Rq
+    ratio = np.where(den > 1e-12, num / np.maximum(den, 1e-12), 0.0)
+    # metal or dielectric: the stack's presence-weighted metallic where the source is a stack, else
+    # (a bare LobeSet) a Fresnel ratio with luminance above 0.25
+    metal = (sc["metallic"] >= 0.5) if sc["metallic"] is not None else (_lum(ratio) > 0.25)
+    fgs = np.clip(1.0 / np.maximum(ratio.max(1), 1e-12), 0.0, 1.0)
+    c_perp_metal = np.clip(ratio * fgs[:, None], 0.0, 1.0)
+    fns = np.clip(_lum(ratio) * fgs / K.DIELECTRIC_REFLECTANCE, 0.0, None)
+    c_perp_diel = np.clip(K.DIELECTRIC_REFLECTANCE * fns, 0.0, 1.0)
+    c_perp_s = np.where(metal[:, None], c_perp_metal, c_perp_diel[:, None])
+    c_perp_d = np.where(metal, 1.0, c_perp_diel)
+    # roughness from the diffuse split (dielectrics), then kept where both lobe weights live
+    dp, dq = _lum(Dp), _lum(Dq)
+    q = np.where(dp > 1e-12, dq / np.maximum(dp, 1e-12), np.where(dq > 0, 1e6, 0.0))
+    k2 = (1.0 - c_perp_d) ** 2
+    r = q * k2 / (1.0 + q * k2)
+    rho = np.sqrt(np.clip(r, 0.0, 1.0))
+    rho = np.where(metal, 0.3, rho)
+    # (w(ρ) = 1 − smoothstep(0.1, 0.5, ρ): both lobe weights are non-zero only inside (0.1, 0.5))
+    rho = np.where(has_s & has_r, np.clip(rho, 0.11, 0.495),
+                   np.where(has_s, np.clip(rho, 0.11, RHO_MAX), np.where(has_r, np.minimum(rho, 0.495), rho)))
+    rho = np.minimum(rho, np.where(has_s | has_r, RHO_MAX, 1.0))
+    r = rho * rho
+    w = K.reflection_weight(rho)
+    u = c_perp_s + (fgs[:, None] - c_perp_s) * _ET     # mean of the unit-weight Fresnel curve
+    Ws = Es / np.maximum(u, 1e-12)
+    Wr = Er / np.maximum(u, 1e-12)
+    ws_max, wr_max = Ws.max(1), Wr.max(1)
+    spec_scale = np.where(has_s, ws_max / np.maximum((1 - r) * (1 - w), 1e-12), 0.0)
+    refl_scale = np.where(has_r, wr_max / np.maximum((1 - r) * w, 1e-12), 0.0)
+    spec_tint = np.where(has_s[:, None], Ws / np.maximum(ws_max, 1e-12)[:, None], 1.0)
+    refl_tint = np.where(has_r[:, None], Wr / np.maximum(wr_max, 1e-12)[:, None], 1.0)
+    size_s = np.where(has_s, cone_s / K.specular_cone_degrees(rho), 1.0)
+    size_r = np.where(has_r, cone_r / K.reflection_cone_degrees(rho), 1.0)
+    # diffuse: mean color C⊥d (20/21)² + C∥d kept through color × diffuse_scale
+    Ed = Dp * (20.0 / 21.0) ** 2 + Dq
+    kd = (1 - r) * k2 * (20.0 / 21.0) ** 2 + r
+    want = Ed / np.maximum(kd, 1e-12)[:, None]
+    ds_diel = want.max(1)
+    col_diel = np.where(ds_diel[:, None] > 1e-12, want / np.maximum(ds_diel, 1e-12)[:, None], 1.0)
+    ds_metal = np.where(_lum(Ed) > 1e-12, _lum(Ed) / np.maximum(_lum(c_perp_metal) * r, 1e-12), 0.0)
+    color = np.where(metal[:, None], c_perp_metal, col_diel)
+    ds = np.where(metal, ds_metal, ds_diel)
+    tint_d = Ed / np.maximum(Ed.max(1, keepdims=True), 1e-12)
+    dropped.flag("diffuse_under_metal", metal & (_lum(Ed) > 0.01)
+                 & (np.abs(tint_d - c_perp_metal / np.maximum(c_perp_metal.max(1, keepdims=True), 1e-12)).max(1) > 0.1))
+    params = SmitsParams(
+        color=np.clip(color, 0, 1), roughness=np.clip(rho, 0, 1), metallic=metal.astype(np.float64), diffuse_scale=ds,
+        specular_scale=spec_scale, reflection_scale=refl_scale, specular_tint=np.clip(spec_tint, 0, None),
+        reflection_tint=np.clip(refl_tint, 0, None), specular_size=size_s, reflection_size=size_r,
+        fresnel_normal_scale=np.where(metal, 1.0, fns), fresnel_grazing_scale=fgs)
+    out = Stack([Layer(params)], emissive_color=desc["emission"], opacity=np.clip(desc["opacity"], 0, 1))
+    through = _lum(desc["trans"]) > 1e-3
+    if np.any(through):
+        # transmitted light: the one-layer network made from the OpenPBR fit (it has transmission)
+        sel = np.flatnonzero(through)
+        sub = _subset_stack(src, sel, P)
+        t_stack, t_drop = openpbr_to_smits(smits_to_openpbr(sub)[0])
+        out = _splice_layer(out, t_stack, sel, P)
+        for name in t_drop:
+            dropped.flag(name, through)
+    return out, dropped.names()
+
+
+def _subset_stack(src, sel, P):
+    """The points ``sel`` of a Stack (or SmitsParams / Layer) over P points."""
+    st = _stack_of(src)
+    if st is None:
+        raise SmitsError("smits_to_single_layer: transmitted light needs the source Stack, not a LobeSet")
+
+    def vec(v):
+        return None if v is None else np.broadcast_to(np.asarray(v, np.float64).reshape(-1, 3), (P, 3))[sel]
+
+    layers = []
+    for layer in st.layers:
+        b = layer.params.broadcast(P)
+        params = SmitsParams(**{k: v[sel] for k, v in b.items()})
+        pres = np.asarray(layer.presence, np.float64)
+        pres = pres if pres.ndim == 0 else np.broadcast_to(pres, (P,))[sel]
+        layers.append(Layer(params, presence=pres, mode=layer.mode, normal=vec(layer.normal),
+                            tangent=vec(layer.tangent), diffuse_normal=vec(layer.diffuse_normal)))
+    em = np.broadcast_to(np.asarray(st.emissive_color, np.float64).reshape(-1, 3), (P, 3))[sel]
+    op = np.asarray(st.opacity, np.float64)
+    op = op if op.ndim == 0 else np.broadcast_to(op, (P,))[sel]
+    return Stack(layers, emissive_color=em, opacity=op)
+
+
+def _splice_layer(base, part, sel, P):
+    """``base`` (one-layer Stack over P points) with the points ``sel`` taken from ``part``."""
+    a = base.layers[0].params.broadcast(P)
+    b = part.layers[0].params.broadcast(len(sel))
+    kw = {}
+    for k, v in a.items():
+        v = np.array(np.broadcast_to(v, np.shape(v)), copy=True)
+        v[sel] = b[k]
+        kw[k] = v
+    em = np.array(np.broadcast_to(np.asarray(base.emissive_color, np.float64).reshape(-1, 3), (P, 3)))
+    em[sel] = np.broadcast_to(np.asarray(part.emissive_color, np.float64).reshape(-1, 3), (len(sel), 3))
+    op = np.array(np.broadcast_to(np.asarray(base.opacity, np.float64), (P,)))
+    op[sel] = np.broadcast_to(np.asarray(part.opacity, np.float64), (len(sel),))
+    return Stack([Layer(SmitsParams(**kw))], emissive_color=em, opacity=op)
 
 
 def copy_to_preview(src):

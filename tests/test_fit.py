@@ -322,3 +322,49 @@ def test_lacquered_metal_keeps_its_highlight_through_openpbr(roughness):
     a_src, _ = us.albedo(src.collapse(), wo, samples=4096)
     a_back, _ = us.albedo(back.collapse(), wo, samples=4096)
     assert np.allclose(a_back, a_src, rtol=0.12, atol=0.01), (a_back, a_src)
+
+
+def test_single_layer_fit_returns_one_layer_sources_exactly():
+    """smits_to_single_layer inverts layer_lobes: one isotropic layer without transmission comes
+    back with the same lobes (BSDF L1 ~ 0), over many random layers at once."""
+    rng = np.random.default_rng(3)
+    n = 64
+    metal = (rng.random(n) < 0.5).astype(float)
+    src = SmitsParams(color=rng.uniform(0.05, 0.95, (n, 3)), roughness=rng.uniform(0.0, 0.8, n), metallic=metal,
+                      specular_scale=rng.uniform(0.5, 1.5, n), fresnel_normal_scale=rng.uniform(0.6, 1.8, n),
+                      specular_size=rng.uniform(0.7, 1.4, n))
+    back, dropped = F.smits_to_single_layer(src)
+    assert len(back.layers) == 1 and dropped == []
+    e = F.conversion_errors_batch(src, back, render=False)
+    assert np.max(e["bsdf_rel_l1"]) < 2e-3, np.max(e["bsdf_rel_l1"])
+    assert np.max(e["albedo_rmse"]) < 2e-3
+
+
+def test_single_layer_fit_of_stacks_beats_the_openpbr_detour():
+    """Layered stacks (dust over copper, lacquer over copper and over paint) collapse into one
+    Smits layer closer to the source than the one-layer network made from the OpenPBR fit."""
+    copper = SmitsParams(color=(0.955, 0.637, 0.538), roughness=0.25, metallic=1.0)
+    dust = SmitsParams(color=(0.5, 0.45, 0.4), roughness=0.9)
+    paint = SmitsParams(color=(0.6, 0.1, 0.1), roughness=0.35)
+    lacquer = SmitsParams(color=(1, 1, 1), roughness=0.02, transmission=1.0)
+    stacks = [Stack([Layer(copper), Layer(dust, presence=0.5)]), Stack([Layer(copper), Layer(lacquer, mode="coat")]),
+              Stack([Layer(paint), Layer(lacquer, mode="coat")])]
+    for s in stacks:
+        direct, _ = F.smits_to_single_layer(s)
+        detour, _ = F.openpbr_to_smits(F.smits_to_openpbr(s)[0])
+        ed = F.conversion_errors(s, direct, exact=False)
+        eo = F.conversion_errors(s, detour, exact=False)
+        assert ed["sphere_rmse"] < eo["sphere_rmse"] and ed["sphere_rmse"] < 0.12, (ed, eo)
+        assert ed["albedo_rmse"] < 0.1, ed
+
+
+def test_single_layer_fit_keeps_transmission_through_openpbr():
+    """A point with transmitted light (a thin leaf) takes the OpenPBR route and keeps its
+    transmission; the opaque point beside it takes the direct fit (exact)."""
+    src = Stack([Layer(SmitsParams(color=np.array([[0.2, 0.6, 0.1], [0.5, 0.5, 0.5]]), roughness=0.4,
+                                   transmission=np.array([0.6, 0.0]), thin=np.array([True, False])))])
+    back, _ = F.smits_to_single_layer(src)
+    t = np.asarray(back.layers[0].params.broadcast(2)["transmission"])
+    assert t[0] > 0.3 and t[1] == 0.0
+    e = F.conversion_errors_batch(src, back, render=False)
+    assert e["bsdf_rel_l1"][1] < 2e-3 and e["albedo_rmse"][0] < 0.1, e

@@ -23,6 +23,8 @@ A bake of the prim ``--prim`` (default: the stage's defaultPrim) of ``INPUT`` in
    computation is pointwise, so the result does not depend on ``N``.  A full bake runs the tiles
    ``0..N-1`` in one process (``N = ceil(T / tile_texels)``, or the ``N`` of tile files already in
    the work folder) and skips those already present: a killed bake started again resumes.
+   Tile files hold float32 values, the precision of every output (USD ``float`` attributes,
+   half-float EXR, 8-bit PNG).  Material-only bakes run ``threads`` tiles at once.
 4. **Assembly** (:func:`merge`, automatic at the end of a full bake): the tile files (one complete
    set ``0..N-1``) are concatenated, every product is written per mesh and UDIM tile as an image
    (dilated with :func:`usdsmits.bake.dilate`, :func:`usdsmits.bake.default_padding` rings),
@@ -475,7 +477,7 @@ def _compute_tile(job: _Job, k, n, tracer_box, progress):
                 arrays["ao"] = ao_product(tracer_box["tracer"], c0, tex["position"][sl], tex["normal"][sl],
                                           tex["tangent"][sl], tri)
             for key, v in arrays.items():
-                out.setdefault(f"{j}/{key}", []).append(np.asarray(v, np.float64))
+                out.setdefault(f"{j}/{key}", []).append(np.asarray(v, np.float32))
             for key, v in strs.items():
                 sk = f"{j}/{key}"
                 if not (key == "preview.opacity_mode" and strings.get(sk) == "presence"):

@@ -27,9 +27,9 @@ tangent-space normal map (the targets hold one normal).
 
 The stack (widened, flattened) is fitted per texel with :mod:`usdsmits.converters.fit`:
 ``smits_to_preview(stack, exact=False)`` (the textbook UsdPreviewSurface, as ``usdsmits
-convert`` does), ``smits_to_openpbr(stack)``, and the single-layer Smits network is
-``openpbr_to_smits`` of the fitted OpenPBR parameters (one Smits layer, the coat as its reflection
-lobe).
+convert`` does), ``smits_to_openpbr(stack)``, and the single-layer Smits network
+``smits_to_single_layer(stack)`` (fitted in the Smits lobe space: a one-layer source comes back
+exactly; texels with transmitted light go through OpenPBR).
 
 Lighting
 --------
@@ -321,7 +321,7 @@ def material_products(sources, material_index, st, position, width, height, supe
             lobes = fit.collapsed(stack)
             prev, _ = fit.smits_to_preview(stack, exact=False, lobes=lobes)
             opbr, _ = fit.smits_to_openpbr(stack, lobes=lobes)
-            smits, _ = fit.openpbr_to_smits(opbr)
+            smits, _ = fit.smits_to_single_layer(stack, lobes=lobes)
             part: dict[str, np.ndarray] = {}
             sparts: dict[str, str] = {}
             _fields(prev, m, "preview", part, sparts)
