@@ -494,15 +494,16 @@ def _smits_stack(graph, cap=MAX_BAKE_RESOLUTION):
     return graph.evaluate(points), res, graph.evaluate(sub)
 
 
-def _fit_target(target: str, mtlx_model: str, stack, exact=True, masks=False):
+def _fit_target(target: str, mtlx_model: str, stack, exact=True, masks=False, lobes=None):
     """Fitted target params over the stack's points and the dropped features (names over all
-    points, or with ``masks`` a dict of per-point masks)."""
+    points, or with ``masks`` a dict of per-point masks). ``lobes``: the stack's collapse
+    (``fit.collapsed``) when several targets are fitted from one stack."""
     fit, *_ = _converters()
     if target == "preview":
-        return fit.smits_to_preview(stack, exact=exact, masks=masks)
+        return fit.smits_to_preview(stack, exact=exact, masks=masks, lobes=lobes)
     if mtlx_model == "open_pbr":
-        return fit.smits_to_openpbr(stack, masks=masks)
-    return fit.smits_to_standard_surface(stack, masks=masks)
+        return fit.smits_to_openpbr(stack, masks=masks, lobes=lobes)
+    return fit.smits_to_standard_surface(stack, masks=masks, lobes=lobes)
 
 
 def _split_params(params, name, key_prefix, res, baker, color_fields):
@@ -965,9 +966,12 @@ def _fit_group(jobs, mtlx_model, exact):
     n = len(jobs)
     for j in jobs:
         j.fitted = {}
+    # one collapse and one evaluation of the source on the error grid for every target
+    lobes = fit.collapsed(stack)
+    source = fit.BatchValues(lobes, exact=exact)
     for target in jobs[0].targets:
-        params, masks = _fit_target(target, mtlx_model, stack, exact, masks=True)
-        errors = fit.conversion_errors_batch(stack, params, exact=exact)
+        params, masks = _fit_target(target, mtlx_model, stack, exact, masks=True, lobes=lobes)
+        errors = fit.conversion_errors_batch(source, params, exact=exact)
         dropped = _dropped_rows(masks, n)
         colors = _color_fields(params)
         model = "UsdPreviewSurface" if target == "preview" else MTLX_MODELS[mtlx_model]

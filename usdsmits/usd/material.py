@@ -741,6 +741,14 @@ def _same(a, b) -> bool:
         return False
     if isinstance(a, str) or isinstance(b, str):
         return a == b
+    # plain Python for numbers and short tuples (this runs per authored input): |a − b| ≤ 1e-7
+    # elementwise with equal shapes, as the numpy path below
+    ta = a if isinstance(a, (tuple, list)) else ((a,) if isinstance(a, (int, float, np.number)) else None)
+    tb = b if isinstance(b, (tuple, list)) else ((b,) if isinstance(b, (int, float, np.number)) else None)
+    if ta is not None and tb is not None and all(isinstance(x, (int, float, np.number)) for x in (*ta, *tb)):
+        if len(ta) != len(tb) or (isinstance(a, (tuple, list)) != isinstance(b, (tuple, list))):
+            return False
+        return all(float(x) == float(y) or abs(float(x) - float(y)) <= 1e-7 for x, y in zip(ta, tb))
     try:
         return bool(np.allclose(np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64),
                                 rtol=0, atol=1e-7)) and np.shape(a) == np.shape(b)
