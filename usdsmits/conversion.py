@@ -119,10 +119,16 @@ def _graph_textures(graph):
 
 
 def _is_constant(a, tol=1e-6):
-    a = np.asarray(a, dtype=np.float64)
+    """Every row within ``tol`` × max(1, |first row|) of the first row (NaN: not constant); by the
+    per-column extremes, without temporaries the size of ``a``."""
+    a = np.asarray(a)
+    if a.dtype.kind not in "fc":
+        a = a.astype(np.float64)
     if a.ndim == 0 or a.shape[0] <= 1:
         return True
-    return bool(np.all(np.abs(a - a[:1]) <= tol * np.maximum(1.0, np.abs(a[:1]))))
+    a0 = a[0].astype(np.float64)
+    t = tol * np.maximum(1.0, np.abs(a0))
+    return bool(np.all(a.max(axis=0).astype(np.float64) - a0 <= t) and np.all(a0 - a.min(axis=0).astype(np.float64) <= t))
 
 
 def _first(a):

@@ -661,19 +661,31 @@ def merge(outdir, *, threads=1, progress=None) -> BakeReport:
 
 class _TextureWriter:
     """The ``baker`` interface of :mod:`usdsmits.conversion` (``write(name, key, values, res)``) for
-    per-texel values of one mesh: scattered into its UDIM tile images, dilated, written atomically."""
+    per-texel values of one mesh: scattered into its UDIM tile images, dilated, written atomically.
 
-    def __init__(self, folder, raster, tx):
+    With a thread ``pool`` the images are made and written in the background: ``write`` returns the
+    (deterministic) path at once, and :meth:`finish` waits for every image and raises the first
+    error; the layer that references them is committed only after that."""
+
+    def __init__(self, folder, raster, tx, pool=None):
         self.folder = folder
         self.raster = raster
         self.tx = tx
+        self.pool = pool
+        self.pending: dict[str, object] = {}
         self.written: list[str] = []
 
+    def finish(self):
+        """Wait for the background writes; raise the first error (after all of them ended)."""
+        from concurrent.futures import wait
+
+        futures = list(self.pending.values())
+        self.pending.clear()
+        wait(futures)
+        for f in futures:
+            f.result()
+
     def write(self, name, key, values, res=None):
-        import OpenImageIO as oiio
-
-        from usdsmits.bake.raster import default_padding, dilate
-
         os.makedirs(self.folder, exist_ok=True)
         v = np.asarray(values, np.float64)
         tiles = [self.raster.tiles[t] for t in sorted(self.raster.tiles)]
@@ -688,36 +700,50 @@ class _TextureWriter:
         for t in tiles:
             part = v[off:off + t.count]
             off += t.count
-            img = t.image(part, dtype=np.float32)
-            img = dilate(img, t.mask, default_padding((t.width, t.height)))
             path = authored.replace("<UDIM>", str(t.tile))
-            if png:
-                data = np.clip(np.round(img * 255.0), 0, 255).astype(np.uint8)
-                spec = oiio.ImageSpec(t.width, t.height, img.shape[2], oiio.UINT8)
-            else:
-                data = np.ascontiguousarray(img, np.float32)
-                spec = oiio.ImageSpec(t.width, t.height, img.shape[2], oiio.FLOAT if key == "normal" else oiio.HALF)
-                spec.attribute("compression", "zip")
-            buf = oiio.ImageBuf(spec)
-            buf.set_pixels(oiio.ROI(), np.ascontiguousarray(data))
-            tmp = f"{path[:-len(ext)]}.tmp{os.getpid()}{ext}"
-            if not buf.write(tmp):
-                raise SmitsError(f"{path}: cannot write texture: {buf.geterror()}")
-            os.replace(tmp, path)
-            self.written.append(path)
-            if self.tx:
-                txp = path[:-len(ext)] + ".tx"
-                ttmp = f"{path[:-len(ext)]}.tmp{os.getpid()}.tx"
-                cfg = oiio.ImageSpec()
-                cfg.attribute("maketx:filtername", "box")
-                cfg.attribute("maketx:fixnan", "box3")
-                if not oiio.ImageBufAlgo.make_texture(oiio.MakeTxTexture, path, ttmp, cfg):
-                    raise SmitsError(f"{txp}: make_texture failed: {oiio.geterror()}")
-                os.replace(ttmp, txp)
-                self.written.append(txp)
+            if self.pool is None:
+                self._write_tile(t, part, path, png, ext, key)
+                continue
+            if path in self.pending:            # the same image again: after the first one
+                self.pending.pop(path).result()
+            while len(self.pending) >= 2 * self.pool._max_workers + 2:   # bounded memory
+                self.pending.pop(next(iter(self.pending))).result()
+            self.pending[path] = self.pool.submit(self._write_tile, t, part, path, png, ext, key)
         if self.tx:
             return authored[:-len(ext)] + ".tx"
         return authored
+
+    def _write_tile(self, t, part, path, png, ext, key):
+        import OpenImageIO as oiio
+
+        from usdsmits.bake.raster import default_padding, dilate
+
+        img = t.image(part, dtype=np.float32)
+        img = dilate(img, t.mask, default_padding((t.width, t.height)))
+        if png:
+            data = np.clip(np.round(img * 255.0), 0, 255).astype(np.uint8)
+            spec = oiio.ImageSpec(t.width, t.height, img.shape[2], oiio.UINT8)
+        else:
+            data = np.ascontiguousarray(img, np.float32)
+            spec = oiio.ImageSpec(t.width, t.height, img.shape[2], oiio.FLOAT if key == "normal" else oiio.HALF)
+            spec.attribute("compression", "zip")
+        buf = oiio.ImageBuf(spec)
+        buf.set_pixels(oiio.ROI(), np.ascontiguousarray(data))
+        tmp = f"{path[:-len(ext)]}.tmp{os.getpid()}{ext}"
+        if not buf.write(tmp):
+            raise SmitsError(f"{path}: cannot write texture: {buf.geterror()}")
+        os.replace(tmp, path)
+        self.written.append(path)
+        if self.tx:
+            txp = path[:-len(ext)] + ".tx"
+            ttmp = f"{path[:-len(ext)]}.tmp{os.getpid()}.tx"
+            cfg = oiio.ImageSpec()
+            cfg.attribute("maketx:filtername", "box")
+            cfg.attribute("maketx:fixnan", "box3")
+            if not oiio.ImageBufAlgo.make_texture(oiio.MakeTxTexture, path, ttmp, cfg):
+                raise SmitsError(f"{txp}: make_texture failed: {oiio.geterror()}")
+            os.replace(ttmp, txp)
+            self.written.append(txp)
 
 
 def _load_tiles(job: _Job, n):
@@ -772,9 +798,14 @@ def _assemble(job: _Job, n) -> BakeReport:
     from usdsmits.output_layer import commit_layer, discard_layer, new_layer, relative_asset
     from usdsmits.usd.material import write_material
 
+    from concurrent.futures import ThreadPoolExecutor
+
     data = _load_tiles(job, n)
     out = job.output
     s = job.settings
+    # texture images are dilated and written on worker threads while the networks are authored
+    pool = ThreadPoolExecutor(max(1, int(job.threads)))
+    writers: list[_TextureWriter] = []
     layer = new_layer(out, default_prim=job.name, up_axis=job.up_axis, meters_per_unit=job.mpu)
     written, constants = [], {}
     try:
@@ -791,7 +822,8 @@ def _assemble(job: _Job, n) -> BakeReport:
             mname = job.mesh_names[j]
             mpath = f"{root_path}/StandinLooks/{mname}"
             mat_paths.append(mpath)
-            writer = _TextureWriter(job.texdir, job.rasters[j], s.tx)
+            writer = _TextureWriter(job.texdir, job.rasters[j], s.tx, pool)
+            writers.append(writer)
             count = job.counts[j]
             lighting = arrays.get("lighting")
             # normal map (tangent space, encoded *0.5+0.5)
@@ -829,13 +861,22 @@ def _assemble(job: _Job, n) -> BakeReport:
             opbr = dataclasses.replace(opbr, geometry_thin_walled=bool(np.any(np.asarray(opbr.geometry_thin_walled))))
             cparams, mtex = _mtlx_outputs(opbr, mname, count, writer, normal_path, "open_pbr")
             mtlx_usd.author_mtlx_network(layer, mpath, cparams, model="open_pbr", textures=mtex or None)
-            written += writer.written
         _author_root(stage, job, root, mat_paths)
-        # AO / lighting textures are referenced by the networks; nothing else to write
+        # every texture on disk before the layer that references them
+        for writer in writers:
+            writer.finish()
+            written += writer.written
         commit_layer(layer, out)
     except BaseException:
+        for writer in writers:
+            try:
+                writer.finish()
+            except Exception:  # noqa: BLE001 - the first error is already on its way
+                pass
         discard_layer(layer)
         raise
+    finally:
+        pool.shutdown(wait=True)
     shutil.rmtree(job.workdir, ignore_errors=True)
     work = os.path.join(job.outdir, WORK)
     if os.path.isdir(work) and not os.listdir(work):

@@ -404,7 +404,7 @@ def _texel_attributes(flat, tri, width, height, x, y, pos, nrm, tan, st, dpds, d
         o_bit[k, 2] = sw * (nx * ty - ny * tx)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _dilate_kernel(img, filled, rings):
     h, w, nc = img.shape
     cur = filled.copy()
