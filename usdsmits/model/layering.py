@@ -10,10 +10,12 @@ Public: :class:`Layer`, :class:`Stack`, :data:`CAPACITY`, :func:`merge_lobes`.
 
 from __future__ import annotations
 
+import math
 import warnings
 from dataclasses import dataclass, field
 from typing import Any, Sequence
 
+import numba
 import numpy as np
 
 from usdsmits.errors import SmitsError
@@ -117,6 +119,7 @@ _REFLECTED = ("D", "S", "R")
 _TRANSMITTED = ("TD", "TS", "TR")
 _LN10 = float(np.log(1.0 / K.CONE_PEAK_FRACTION))
 _DIFFUSE_AVG2 = (20.0 / 21.0) ** 2
+_LUM = tuple(float(x) for x in K.LUMINANCE_REC709)
 
 
 def _average_color(lobe: Lobe, cat: str) -> np.ndarray:
@@ -174,29 +177,125 @@ def _unit(v):
     return v / np.where(length > 1e-12, length, 1.0)
 
 
+#: _average_color's cases, by category, for the compiled combine
+_AVG_KIND = {"D": 0, "TD": 1, "S": 2, "R": 2, "TS": 3, "TR": 3}
+
+
+@numba.njit(cache=True, nogil=True)
+def _nb_avg_lum(kind, cp, cq, eta, i):
+    """luminance(_average_color(lobe, cat)) at point i (kind from :data:`_AVG_KIND`)."""
+    lum = 0.0
+    for c in range(3):
+        if kind == 0:
+            v = cp[i, c] * _DIFFUSE_AVG2 + cq[i, c]
+        elif kind == 1:
+            v = cp[i, c]
+        else:
+            v = cp[i, c] + (cq[i, c] - cp[i, c]) / 21.0
+        lum += _LUM[c] * v
+    if kind == 3:
+        e = min(eta[i], 1.0)
+        lum *= e * e
+    return lum
+
+
+@numba.njit(cache=True, nogil=True)
+def _nb_cone(p):
+    s2 = _LN10 / p
+    s2 = min(max(s2, 0.0), 1.0)
+    return math.degrees(2.0 * math.asin(math.sqrt(s2)))
+
+
+@numba.njit(cache=True, nogil=True)
+def _nb_exponent(cone):
+    h = math.radians(cone) * 0.5
+    s = math.sin(h)
+    return _LN10 / (s * s)
+
+
+@numba.njit(cache=True, nogil=True)
+def _nb_combine(kind, ap, aq, an, at, a_eta, bp, bq, bn, bt, b_eta, wa, wb, cp, cq, nn, tt, k):
+    """Colors, energy share k, normal and tangent of wa·a + wb·b (see :func:`_combine`)."""
+    for i in range(cp.shape[0]):
+        ea = wa[i] * _nb_avg_lum(kind, ap, aq, a_eta, i)
+        eb = wb[i] * _nb_avg_lum(kind, bp, bq, b_eta, i)
+        tot = ea + eb
+        if tot > 0.0:
+            ki = ea / tot
+        elif wa[i] + wb[i] > 0:
+            ki = wa[i] / max(wa[i] + wb[i], 1e-300)
+        else:
+            ki = 0.5
+        k[i] = ki
+        ln = 0.0
+        for c in range(3):
+            cp[i, c] = wa[i] * ap[i, c] + wb[i] * bp[i, c]
+            cq[i, c] = wa[i] * aq[i, c] + wb[i] * bq[i, c]
+            v = ki * an[i, c] + (1.0 - ki) * bn[i, c]
+            nn[i, c] = v
+            ln += v * v
+        ln = math.sqrt(ln)
+        if ln > 1e-12:
+            for c in range(3):
+                nn[i, c] /= ln
+        d = 0.0
+        for c in range(3):
+            v = ki * at[i, c] + (1.0 - ki) * bt[i, c]
+            tt[i, c] = v
+            d += v * nn[i, c]
+        lt = 0.0
+        for c in range(3):
+            v = tt[i, c] - d * nn[i, c]
+            tt[i, c] = v
+            lt += v * v
+        lt = math.sqrt(lt)
+        if lt > 1e-12:
+            for c in range(3):
+                tt[i, c] /= lt
+
+
+@numba.njit(cache=True, nogil=True)
+def _nb_blend_exponent(k, pa, pb, out):
+    """cone_to_exponent(k·cone(pa) + (1 − k)·cone(pb)): cone angles, not exponents, blend."""
+    for i in range(out.shape[0]):
+        out[i] = _nb_exponent(k[i] * _nb_cone(pa[i]) + (1.0 - k[i]) * _nb_cone(pb[i]))
+
+
+def _pv(x, P, tail=()):
+    """``x`` as a float64 array over P points (a broadcast view where it is shared)."""
+    a = np.asarray(x, dtype=np.float64)
+    return np.broadcast_to(a, (P,) + tail) if a.shape != (P,) + tail else a
+
+
 def _combine(a: Lobe, b: Lobe, cat: str, wa, wb, P) -> Lobe:
-    """wa·a + wb·b: colors linear; cones, normals, tangents, η weighted by energy."""
-    wa = np.broadcast_to(np.asarray(wa, dtype=np.float64), (P,))
-    wb = np.broadcast_to(np.asarray(wb, dtype=np.float64), (P,))
-    cperp = wa[:, None] * a.cperp + wb[:, None] * b.cperp
-    cpar = wa[:, None] * a.cpar + wb[:, None] * b.cpar
-    ea = wa * lobe_energy(a, cat)
-    eb = wb * lobe_energy(b, cat)
-    tot = ea + eb
-    k = np.where(tot > 0.0, ea / np.where(tot > 0.0, tot, 1.0), np.where(wa + wb > 0, wa / np.maximum(wa + wb, 1e-300), 0.5))
-    kk = k[:, None]
-    normal = _unit(kk * a.normal + (1.0 - kk) * b.normal)
-    tangent = kk * a.tangent + (1.0 - kk) * b.tangent
-    tangent = _unit(tangent - np.sum(tangent * normal, axis=1, keepdims=True) * normal)
+    """wa·a + wb·b: colors linear; cones, normals, tangents, η weighted by energy (one compiled
+    pass per point; the energy share is that of :func:`lobe_energy`)."""
+    wa = _pv(wa, P)
+    wb = _pv(wb, P)
+    cperp, cpar = np.empty((P, 3)), np.empty((P, 3))
+    normal, tangent = np.empty((P, 3)), np.empty((P, 3))
+    k = np.empty(P)
+    one = np.ones(P)
+    a_eta = _pv(a.eta, P) if a.eta is not None else one
+    b_eta = _pv(b.eta, P) if b.eta is not None else one
+    _nb_combine(_AVG_KIND[cat], _pv(a.cperp, P, (3,)), _pv(a.cpar, P, (3,)), _pv(a.normal, P, (3,)),
+                _pv(a.tangent, P, (3,)), a_eta, _pv(b.cperp, P, (3,)), _pv(b.cpar, P, (3,)), _pv(b.normal, P, (3,)),
+                _pv(b.tangent, P, (3,)), b_eta, wa, wb, cperp, cpar, normal, tangent, k)
     out = Lobe(cperp=cperp, cpar=cpar, normal=normal, tangent=tangent)
+
+    def blend(pa, pb):
+        o = np.empty(P)
+        _nb_blend_exponent(k, _pv(pa, P), _pv(pb, P), o)
+        return o
+
     if cat in ("S", "R", "TS", "TR"):
         # cone angles (not exponents) blend: closer to a perceptual blend (notes: "Blend Visual Phenomena")
-        out.p_t = K.cone_to_exponent(k * _cone_degrees(a.p_t) + (1 - k) * _cone_degrees(b.p_t))
+        out.p_t = blend(a.p_t, b.p_t)
         if cat in ("S", "R"):
-            out.p_b = K.cone_to_exponent(k * _cone_degrees(a.p_b) + (1 - k) * _cone_degrees(b.p_b))
+            out.p_b = blend(a.p_b, b.p_b)
         else:
             out.eta = k * a.eta + (1 - k) * b.eta
-            out.fresnel_p = K.cone_to_exponent(k * _cone_degrees(a.fresnel_p) + (1 - k) * _cone_degrees(b.fresnel_p))
+            out.fresnel_p = blend(a.fresnel_p, b.fresnel_p)
     return out
 
 
