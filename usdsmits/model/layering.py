@@ -227,31 +227,27 @@ def _nb_combine(kind, ap, aq, an, at, a_eta, bp, bq, bn, bt, b_eta, wa, wb, cp, 
         else:
             ki = 0.5
         k[i] = ki
-        ln = 0.0
         for c in range(3):
             cp[i, c] = wa[i] * ap[i, c] + wb[i] * bp[i, c]
             cq[i, c] = wa[i] * aq[i, c] + wb[i] * bq[i, c]
-            v = ki * an[i, c] + (1.0 - ki) * bn[i, c]
-            nn[i, c] = v
-            ln += v * v
-        ln = math.sqrt(ln)
-        if ln > 1e-12:
-            for c in range(3):
-                nn[i, c] /= ln
+            nn[i, c] = ki * an[i, c] + (1.0 - ki) * bn[i, c]
+        _nb_unit_row(nn, i)
         d = 0.0
         for c in range(3):
-            v = ki * at[i, c] + (1.0 - ki) * bt[i, c]
-            tt[i, c] = v
-            d += v * nn[i, c]
-        lt = 0.0
+            tt[i, c] = ki * at[i, c] + (1.0 - ki) * bt[i, c]
+            d += tt[i, c] * nn[i, c]
         for c in range(3):
-            v = tt[i, c] - d * nn[i, c]
-            tt[i, c] = v
-            lt += v * v
-        lt = math.sqrt(lt)
-        if lt > 1e-12:
-            for c in range(3):
-                tt[i, c] /= lt
+            tt[i, c] -= d * nn[i, c]
+        _nb_unit_row(tt, i)
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _nb_unit_row(v, i):
+    """Row i of v divided by its length where that is above 1e-12 (as :func:`_unit`)."""
+    n = math.sqrt(v[i, 0] * v[i, 0] + v[i, 1] * v[i, 1] + v[i, 2] * v[i, 2])
+    if n > 1e-12:
+        for c in range(3):
+            v[i, c] /= n
 
 
 @numba.njit(cache=True, nogil=True)
