@@ -5,8 +5,9 @@ along the normal by a sum of sines) under a constant white environment, the defa
 (Smits: color 0.5, roughness 0.5, dielectric), 256x256, 64 spp, max depth 3 (Mitsuba's convention:
 camera segment plus two bounces).  ``--res``, ``--spp``, ``--subdivisions`` and ``--max-depth`` override.
 
-Prints one JSON line per figure: paths/s with 1 and 2 worker threads, the share of worker time spent
-in Embree ray casting (intersection and occlusion calls), and Mitsuba 3's ``path`` integrator with a
+Prints one JSON line per figure: paths/s with 1 and 2 worker threads (``--threads``), the share of
+worker time spent in Embree ray casting (intersection and occlusion calls; ``embree`` says which
+backend cast them, ``path`` which integrator path ran), and Mitsuba 3's ``path`` integrator with a
 ``principled`` BSDF on the same mesh (written to a temporary PLY), same resolution, spp and depth,
 in a subprocess (its LLVM variant; ``DRJIT_LIBLLVM_PATH`` is found when unset), timed on a second
 render after a warm-up render compiles its kernels.  ``{"figure": "peer", "available": false,
@@ -161,7 +162,7 @@ def main(argv=None):
         st = res.stats
         emit(figure="ours", threads=threads, seconds=st["seconds"], paths_per_s=st["paths_per_second"],
              rays_cast=st["rays_cast"], embree_fraction=round(st["embree_fraction"], 3),
-             image_mean=float(res.aovs["beauty"].mean()))
+             image_mean=float(res.aovs["beauty"].mean()), embree=st.get("embree"), path=st.get("path"))
         best = max(best or 0, st["paths_per_second"])
     if not args.no_peer:
         peer = run_peer(ply, w, h, args.spp, args.max_depth)

@@ -198,6 +198,52 @@ def test_same_seed_same_image_any_thread_count(tmp_path):
     assert not np.array_equal(a["beauty"], c["beauty"])
 
 
+@pytest.mark.parametrize("strategy", ["mis", "nee", "bsdf"])
+def test_fast_path_matches_the_general_path(tmp_path, strategy):
+    """The kernel path (scenes without cut-outs) and the general numpy path give the same image:
+    rect light and dome (area-light hits and light sampling through the light objects, the dome in
+    the kernels), then distant, cone and point lights (all in the kernels), Russian roulette on;
+    an emissive material with "nee"."""
+    from usdsmits.trace.lights import DistantLight, PointLight
+
+    stage = _sphere_on_plane(tmp_path)
+    cam = _look_down(4, 3.0)
+    glow = MaterialShader("glow", stack=Stack([Layer(SmitsParams(color=(0.2, 0.5, 0.3), roughness=0.6))],
+                                               emissive_color=(0.3, 0.2, 0.1)))
+    shader = glow if strategy == "nee" else _shader(color=(0.7, 0.6, 0.5), roughness=0.3)
+    scene = load_usd_scene(stage)
+    for lights in (load_lights(stage),
+                   [default_dome(0.4), DistantLight([2.0, 1.5, 1.0], [0.3, 0.8, 0.5]),
+                    DistantLight([1.0, 1.0, 2.0], [-0.5, 0.7, 0.2], angle_deg=25.0), PointLight([3.0, 2, 1], [1, 2, 1])]):
+        out = []
+        for general in (False, True):
+            settings = RenderSettings(width=12, height=10, spp=8, max_depth=4, rr_depth=2, strategy=strategy,
+                                      batch_paths=256)
+            integ = Integrator(scene, lights, [shader] * (len(scene.materials) + 1), cam, settings)
+            assert not integ.cutouts
+            integ.cutouts = general          # forces the general path
+            out.append(integ.render().aovs)
+        for k in out[0]:
+            np.testing.assert_array_equal(out[0][k], out[1][k], err_msg=k)
+        assert out[0]["beauty"].max() > 0
+
+
+def test_fast_path_with_two_materials_matches_the_general_path(tmp_path):
+    stage = _sphere_on_plane(tmp_path)
+    scene = load_usd_scene(stage)
+    scene.materials = ["/A"]
+    scene.material = np.where(np.arange(scene.triangle_count) % 3 == 0, 0, -1).astype(np.int32)
+    shaders = [_shader(color=(0.9, 0.2, 0.2), roughness=0.2, metallic=1.0), _shader(color=(0.3, 0.6, 0.8))]
+    out = []
+    for general in (False, True):
+        settings = RenderSettings(width=10, height=8, spp=8, max_depth=3, batch_paths=128)
+        integ = Integrator(scene, load_lights(stage), shaders, _look_down(4, 3.0), settings)
+        integ.cutouts = general
+        out.append(integ.render().aovs)
+    for k in out[0]:
+        np.testing.assert_array_equal(out[0][k], out[1][k], err_msg=k)
+
+
 # ----------------------------------------------------------------------------------------------
 # scenes
 

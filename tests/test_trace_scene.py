@@ -383,3 +383,37 @@ def test_occluded_and_surface_st_material(tmp_path):
     np.testing.assert_allclose(hit["position"][0], [0.25, 0.75, 0], atol=1e-6)
     assert hit["material"].tolist() == [0, 0, -1]
     np.testing.assert_allclose(hit["tangent"][0], [1, 0, 0, 1], atol=1e-6)
+
+
+def test_nogil_embree_matches_embreex():
+    """The Embree scene the integrator casts rays with (Embree 4 called from numba kernels) finds
+    the hits embreex finds."""
+    embree = pytest.importorskip("usdsmits.trace.embree")
+    from embreex import rtcore_scene
+    from embreex.mesh_construction import TriangleMesh
+    import trimesh
+
+    m = trimesh.creation.icosphere(subdivisions=3)
+    P = np.ascontiguousarray(np.asarray(m.vertices)[m.faces], np.float32)
+    es = embree.open_scene(P)
+    if es is None:
+        pytest.skip("no Embree 4 library next to embreex")
+    ref = rtcore_scene.EmbreeScene()
+    TriangleMesh(ref, P)
+    rng = np.random.default_rng(5)
+    n = 4099                                   # not a multiple of the packet width
+    o = (rng.normal(size=(n, 3)) * np.where(rng.random((n, 1)) < 0.5, 0.3, 3.0)).astype(np.float32)
+    d = rng.normal(size=(n, 3))
+    d = (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)
+    tri, t, u, v = es.intersect(o, d)
+    r = ref.run(o, d, output=1)
+    want = np.where(r["geomID"] < 0, -1, r["primID"])
+    assert np.mean(tri == want) > 0.999 and (tri < 0).any() and (tri >= 0).any()
+    same = (tri == want) & (tri >= 0)
+    np.testing.assert_allclose(t[same], r["tfar"][same], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(u[same], r["u"][same], atol=1e-4)
+    assert np.all(np.isinf(t[tri < 0])) and np.all(u[tri < 0] == 0)
+    tmax = rng.uniform(0.01, 5.0, n)
+    occ = es.occluded(o, d, tmax)
+    occ_ref = ref.run(o, d, dists=tmax.astype(np.float32), query="OCCLUDED") >= 0
+    assert np.mean(occ == occ_ref) > 0.999 and occ.any() and (~occ).any()

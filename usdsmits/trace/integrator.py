@@ -46,6 +46,17 @@ and collapsed per point.
 **Determinism**: every random number is a counter-based hash of (seed, pixel, sample, segment,
 dimension), so an image does not depend on the batch partition or the number of threads; per-pixel
 sums run over the samples in order, so the same command gives bit-identical files.
+
+**Execution**: rays are cast by :mod:`usdsmits.trace.embree` (Embree 4 called from numba kernels,
+without the GIL; embreex when that library is not available).  Scenes without cut-out or textured
+materials take the fast path (:meth:`Integrator._trace_batch_fast`): each per-segment pass -- camera
+rays, surface interpolation, escaped-ray emission, light sampling, the MIS weights and shadow rays of
+next-event estimation, Russian roulette, the next rays, the per-pixel means -- is one ``nogil``
+kernel of :mod:`usdsmits.trace._wavefront`, between the BSDF kernels; the arrays live in a per-thread
+workspace reused from batch to batch (fresh arrays cost page faults).  Constant domes, distant and
+point lights are sampled and evaluated in the kernels, other lights through their vectorized
+methods.  Other scenes go through the general path (numpy passes, one material at a time); both
+paths compute the same numbers.
 """
 
 from __future__ import annotations
@@ -64,6 +75,9 @@ import numpy as np
 
 from usdsmits.errors import SmitsError
 from usdsmits.model import kernels
+from usdsmits.trace import _wavefront as _wf
+from usdsmits.trace.camera import Camera
+from usdsmits.trace.embree import intersect_rays, occluded_rays
 from usdsmits.trace.film import Film
 
 __all__ = ["RenderWarning", "RenderSettings", "RenderResult", "MaterialShader", "material_shaders",
@@ -268,20 +282,27 @@ class MaterialShader:
 
         return cls(name, stack=Stack([Layer(SmitsParams(**DEFAULT_MATERIAL))]))
 
-    def shade(self, g, idx) -> _Shade:
+    def shade(self, g, idx, ws=None) -> _Shade:
         """Lobe sets at hits ``idx`` of the geometry dict ``g`` (position, normal, ng, tangent,
-        bitangent, st)."""
-        m = idx.size
-        n, t, b, ng = g["normal"][idx], g["tangent"][idx], g["bitangent"][idx], g["ng"][idx]
+        bitangent, st); ``idx`` None: all of them.  ``ws``: a workspace (``get(name, shape,
+        dtype)``) for the field array of a constant material."""
+        if idx is None:
+            m = g["normal"].shape[0]
+            n, t, b, ng = g["normal"], g["tangent"], g["bitangent"], g["ng"]
+        else:
+            m = idx.size
+            n, t, b, ng = g["normal"][idx], g["tangent"][idx], g["bitangent"][idx], g["ng"][idx]
         if self.constant:
-            F = np.empty((self.F0.size, m), self.F0.dtype)
+            shape = (self.F0.size, m)
+            F = np.empty(shape, self.F0.dtype) if ws is None or m < 2 else ws.get("F", shape, self.F0.dtype)
             _fill_frames(self.F0, self.frame_rows, F, n, t, b, ng)
             em = None if self.emission is None else np.broadcast_to(self.emission, (m, 3))
             pr = None if self.presence is None else np.full(m, self.presence)
             return _Shade(_per_point((F, self.slot_row, self.slot_frame) + self.tables), em, pr)
         from usdsmits.patterns import ShadingPoints
 
-        pts = ShadingPoints(st=g["st"][idx], position=g["position"][idx], normal=n, tangent=t, bitangent=b)
+        sel = slice(None) if idx is None else idx
+        pts = ShadingPoints(st=g["st"][sel], position=g["position"][sel], normal=n, tangent=t, bitangent=b)
         with self._lock:    # pattern objects (texture caches) are shared by the workers
             stack = self.compiled.evaluate(pts)
         lobes = stack.collapse(normal=n, tangent=t, face_normal=ng)
@@ -393,6 +414,28 @@ class RenderResult:
     stats: dict = field(default_factory=dict)
 
 
+class _Workspace:
+    """Named arrays reused from batch to batch (one workspace per worker thread)."""
+
+    def __init__(self):
+        self._bufs = {}
+
+    def get(self, name, shape, dtype):
+        """A C-contiguous array of ``shape`` and ``dtype`` (contents undefined); the same memory
+        for the same name until a larger one is asked for."""
+        if isinstance(shape, tuple):
+            size = 1
+            for x in shape:
+                size *= x
+        else:
+            size = shape
+        buf = self._bufs.get(name)
+        if buf is None or buf.size < size or buf.dtype != dtype:
+            grow = 0 if buf is None or buf.dtype != dtype else buf.size * 3 // 2
+            buf = self._bufs[name] = np.empty(max(size, grow, 1), dtype)
+        return buf[:size].reshape(shape)
+
+
 class _Counters:
     def __init__(self):
         self.rays = 0
@@ -404,8 +447,7 @@ class Integrator:
     """Path tracer over ``scene`` lit by ``lights`` seen through ``camera`` (see the module text)."""
 
     def __init__(self, scene, lights, shaders, camera, settings: RenderSettings):
-        from embreex import rtcore_scene
-        from embreex.mesh_construction import TriangleMesh
+        from usdsmits.trace.embree import open_scene
 
         settings.check()
         self.scene = scene
@@ -416,9 +458,15 @@ class Integrator:
                              f"default), got {len(self.shaders)}")
         self.camera = camera
         self.s = settings
-        self._embree = rtcore_scene.EmbreeScene()
         self._P = np.ascontiguousarray(scene.positions, np.float32)
-        self._mesh = TriangleMesh(self._embree, self._P)
+        # Embree called from the nogil kernels; embreex (which holds the GIL) when that is unavailable
+        self._rt = open_scene(self._P)
+        self._embree = None
+        if self._rt is None:
+            from embreex import rtcore_scene
+            from embreex.mesh_construction import TriangleMesh
+            self._embree = rtcore_scene.EmbreeScene()
+            self._mesh = TriangleMesh(self._embree, self._P)
         self._N = np.ascontiguousarray(scene.normals, np.float32)
         self._T = np.ascontiguousarray(scene.tangents, np.float32)
         self._ST = np.ascontiguousarray(scene.st, np.float32)
@@ -431,10 +479,31 @@ class Integrator:
         self.infinite = [lt for lt in self.lights if lt.is_infinite and not lt.is_delta]
         self.sampled = (self.lights if settings.strategy != "bsdf" else [lt for lt in self.lights if lt.is_delta])
         self.key = np.uint64(int(_mix_py(int(settings.seed) & 0xFFFFFFFFFFFFFFFF)))
+        # lights the wavefront kernels sample / evaluate themselves (None: the light objects do)
+        self._enc_sampled = _wf.encode_lights(self.sampled) if self.sampled else None
+        self._enc_infinite = _wf.encode_lights(self.infinite) if self.infinite else None
+        self._strategy = _wf.STRATEGY_CODE[settings.strategy]
+        self._no_kinds = np.zeros(1, np.int64)
+        self._no_par = np.zeros((1, _wf.LIGHT_PARAMS))
+        self._want_st = any(not getattr(sh, "constant", True) for sh in self.shaders)
+        self._tls = threading.local()
 
     # -- ray queries
-    def _intersect(self, o, d, c):
+    def _intersect(self, o, d, c, out=None):
+        """Closest hits of float32 rays: (tri int64, -1 on a miss; t float64, inf; u, v float32),
+        into the arrays ``out`` when given."""
         t0 = time.perf_counter()
+        if self._rt is not None:
+            m = len(o)
+            if out is None:
+                out = (np.empty(m, np.int64), np.empty(m, np.float64), np.empty(m, np.float32),
+                       np.empty(m, np.float32))
+            tri, t, u, v = out
+            intersect_rays(self._rt.scene, self._rt.intersect_fn, np.ascontiguousarray(o, np.float32),
+                           np.ascontiguousarray(d, np.float32), tri, t, u, v)
+            c.embree_s += time.perf_counter() - t0
+            c.rays += m
+            return tri, t, u, v
         res = self._embree.run(o, d, output=1)
         c.embree_s += time.perf_counter() - t0
         c.rays += len(o)
@@ -443,12 +512,19 @@ class Integrator:
         t = np.where(geom < 0, np.inf, np.asarray(res["tfar"], np.float64))
         return tri, t, np.asarray(res["u"], np.float32), np.asarray(res["v"], np.float32)
 
-    def _occluded(self, o, d, tmax, c):
+    def _occluded(self, o, d, tmax, c, out=None):
         t0 = time.perf_counter()
-        res = self._embree.run(o, d, dists=np.ascontiguousarray(tmax, np.float32), query="OCCLUDED")
+        if self._rt is not None:
+            if out is None:
+                out = np.empty(len(o), np.bool_)
+            occluded_rays(self._rt.scene, self._rt.occluded_fn, np.ascontiguousarray(o, np.float32),
+                          np.ascontiguousarray(d, np.float32), np.ascontiguousarray(tmax, np.float64), out)
+        else:
+            res = self._embree.run(o, d, dists=np.ascontiguousarray(tmax, np.float32), query="OCCLUDED")
+            out = np.asarray(res) >= 0
         c.embree_s += time.perf_counter() - t0
         c.shadow_rays += len(o)
-        return np.asarray(res) >= 0
+        return out
 
     def _geometry(self, tri, u, v):
         m = tri.size
@@ -520,6 +596,13 @@ class Integrator:
 
     # -- one batch of whole pixels
     def trace_batch(self, p0, p1):
+        """Trace the paths of pixels ``p0 .. p1 - 1``: (per-pixel AOV values, counters)."""
+        if self.cutouts:
+            return self._trace_batch_general(p0, p1)
+        return self._trace_batch_fast(p0, p1)
+
+    def _trace_batch_general(self, p0, p1):
+        """Any scene (cut-out and textured materials): numpy passes per segment and material."""
         s = self.s
         spp = s.spp
         c = _Counters()
@@ -664,6 +747,212 @@ class Integrator:
             depth=np.where(nh > 0, dsum / np.maximum(nh, 1), np.inf))
         return values, c
 
+    def _workspace(self, n):
+        """This thread's reusable buffers (fresh arrays for every batch cost page faults: ~30 % of
+        the time, and serialized threads in the kernel's memory map)."""
+        ws = getattr(self._tls, "ws", None)
+        if ws is None:
+            ws = self._tls.ws = _Workspace()
+        return ws
+
+    def _trace_batch_fast(self, p0, p1):
+        """Scenes without cut-outs (constant materials): the per-segment work in nogil kernels of
+        :mod:`usdsmits.trace._wavefront`, the rays cast from them without the GIL."""
+        s = self.s
+        spp = s.spp
+        c = _Counters()
+        npix = p1 - p0
+        n = npix * spp
+        W, H = s.width, s.height
+        cam = self.camera
+        ws = self._workspace(n)
+        f32, f64, i64 = np.float32, np.float64, np.int64
+        pid = ws.get("pid", n, np.uint64)
+        # state of the active paths: two sets, the current segment's and the next one's
+        state = [tuple(ws.get(f"{k}{j}", shp, dt) for k, shp, dt in
+                       (("slot", n, i64), ("o", (n, 3), f32), ("d", (n, 3), f32), ("beta", (n, 3), f64),
+                        ("pdf", n, f64), ("pp", (n, 3), f64))) for j in range(2)]
+        slot, o, d, beta, pdf_prev, p_prev = state[0]
+        if type(cam) is Camera:
+            persp = cam.ortho_width is None
+            _wf.camera_rays(self.key, i64(p0), i64(spp), i64(W), i64(H), cam.position, cam.axes,
+                            float(cam.tan_half_x) if persp else 0.0, 0.0 if persp else float(cam.ortho_width),
+                            persp, o, d, pid)
+        else:
+            _wf.path_ids(i64(p0), i64(spp), pid)
+            pix = p0 + np.arange(n) // spp
+            jit = _uniform(self.key, pid, 0, 2)
+            o[:], d[:] = cam.rays((pix % W) + jit[:, 0], (pix // W) + jit[:, 1], W, H)
+        radiance, albedo, normal = (ws.get(k, (n, 3), f64) for k in ("radiance", "albedo", "normal"))
+        alpha, depth = ws.get("alpha", n, f64), ws.get("depth", n, f64)
+        # pdf_prev 0: the segment starts at the camera (no MIS)
+        _wf.init_paths(radiance, alpha, albedo, normal, depth, slot, beta, pdf_prev, p_prev)
+        no_light = ws.get("no_light", n, np.bool_)
+        no_light[:] = False
+        fwd = np.ascontiguousarray(cam.forward, f64)
+        cam_pos = np.ascontiguousarray(cam.position, f64)
+        film = (radiance, alpha, albedo, normal, depth)
+        hit = tuple(ws.get(k, n, dt) for k, dt in (("tri", i64), ("t", f64), ("u", f32), ("v", f32)))
+        geo = (ws.get("rows", n, i64),) + tuple(ws.get(k, (n, 3), f64) for k in ("pos", "nrm", "ng", "tan", "bit")) + (
+            ws.get("st", (n, 2), f64), ws.get("mat", n, np.int32), ws.get("wo", (3, n), f32))
+        for seg in range(s.max_depth):
+            m = slot.size
+            if m == 0:
+                break
+            dim = 2 + seg * _DIMS_PER_SEGMENT
+            last = seg + 1 >= s.max_depth
+            tri, hit_t, u, v = self._intersect(o, d, c, out=tuple(a[:m] for a in hit))
+            on_light = no_light[:m]
+            if self.area_lights:
+                on_light = self._area_light_hits(seg, o, d, hit_t, slot, beta, pdf_prev, p_prev, radiance, alpha)
+            if self.infinite:
+                if self._enc_infinite is not None:
+                    _wf.escaped_emission(tri, on_light, slot, d, beta, pdf_prev, *self._enc_infinite,
+                                         float(len(self.sampled)), self._strategy, radiance)
+                else:
+                    self._escaped_emission_py(tri, on_light, slot, d, beta, pdf_prev, p_prev, radiance)
+            nh, single = _wf.shade_points(self._P, self._N, self._T, self._ST, self._mat, tri, u, v, on_light, slot, d,
+                                          seg, cam_pos, fwd, alpha, normal, depth, self._want_st, *geo)
+            if nh == 0:
+                break
+            rows, pos, nrm, ng, tan, bit, st, mat = (a[:nh] for a in geo[:-1])
+            wo = geo[-1][:, :nh]
+            g = dict(position=pos, normal=nrm, ng=ng, tangent=tan, bitangent=bit, st=st)
+            nxt = state[(seg + 1) % 2]
+            groups = [(int(mat[0]), None)] if single else self._groups(mat)
+            cnt = 0
+            for mi, sel in groups:
+                cnt = self._shade_group(ws, mi, sel, seg, dim, last, rows, g, wo, slot, pid, beta, film, nxt, cnt, c)
+            if last:
+                break
+            slot, o, d, beta, pdf_prev, p_prev = (a[:cnt] for a in nxt)
+        beauty = np.empty((npix, 3))
+        o_alpha = np.empty(npix)
+        o_albedo = np.empty((npix, 3))
+        o_normal = np.empty((npix, 3))
+        o_depth = np.empty(npix)
+        _wf.pixel_means(i64(spp), radiance, alpha, albedo, normal, depth, beauty, o_alpha, o_albedo, o_normal, o_depth)
+        values = dict(beauty=beauty, alpha=o_alpha, albedo=o_albedo, normal=o_normal, depth=o_depth)
+        return values, c
+
+    def _area_light_hits(self, seg, o, d, hit_t, slot, beta, pdf_prev, p_prev, radiance, alpha):
+        """Rays that reach an analytic area light before any surface: their emission (MIS-weighted);
+        returns the mask of those rays."""
+        m = len(o)
+        light_t = np.full(m, np.inf)
+        light_k = np.full(m, -1)
+        d64 = d.astype(np.float64)
+        o64 = o.astype(np.float64)
+        for k, lt in enumerate(self.area_lights):
+            tl = lt.intersect(o64, d64)
+            nearer = (tl < light_t) & (tl < hit_t)
+            light_t[nearer] = tl[nearer]
+            light_k[nearer] = k
+        on_light = light_k >= 0
+        if on_light.any():
+            idx = np.flatnonzero(on_light)
+            from_camera = pdf_prev == 0.0
+            for k in np.unique(light_k[idx]):
+                sel = idx[light_k[idx] == k]
+                lt = self.area_lights[k]
+                dd = d64[sel]
+                le = lt.radiance(dd)
+                w = self._w_light_hit(lt.pdf(p_prev[sel], dd), pdf_prev[sel], from_camera[sel])
+                radiance[slot[sel]] += beta[sel] * le * w[:, None]
+            if seg == 0:
+                alpha[slot[idx]] = 1.0
+        return np.ascontiguousarray(on_light)
+
+    def _escaped_emission_py(self, tri, on_light, slot, d, beta, pdf_prev, p_prev, radiance):
+        escaped = (tri < 0) & ~on_light
+        if not escaped.any():
+            return
+        idx = np.flatnonzero(escaped)
+        dd = d[idx].astype(np.float64)
+        from_camera = pdf_prev[idx] == 0.0
+        for lt in self.infinite:
+            le = lt.radiance(dd)
+            w = self._w_light_hit(lt.pdf(p_prev[idx], dd), pdf_prev[idx], from_camera)
+            radiance[slot[idx]] += beta[idx] * le * w[:, None]
+
+    def _sample_lights_py(self, dim, ids, pos, wi, le, dist, lpdf, delta):
+        nl = len(self.sampled)
+        ur = _uniform(self.key, ids, dim + _D_LIGHT, 3)
+        choice = np.minimum((ur[:, 0] * nl).astype(np.int64), nl - 1)
+        for k in np.unique(choice):
+            sel = np.flatnonzero(choice == k)
+            lt = self.sampled[k]
+            w_, l_, d_, p_ = lt.sample(pos[sel], ur[sel, 1:3])
+            wi[sel], le[sel], dist[sel], lpdf[sel] = w_, l_, d_, p_
+            delta[sel] = lt.is_delta
+
+    def _shade_group(self, ws, mi, sel, seg, dim, last, rows, g, wo, slot, pid, beta, film, nxt, cnt, c):
+        """Emission, next-event estimation and the BSDF sample at the hits ``rows[sel]`` of material
+        ``mi`` (``sel`` None: all); appends the continuing paths to ``nxt`` from ``cnt`` on and
+        returns the new count."""
+        s = self.s
+        radiance, alpha, albedo, normal, depth = film
+        sh = self.shaders[mi]
+        if sel is None:
+            act = rows
+        else:
+            act = rows[sel]
+            g = {k: np.ascontiguousarray(a[sel]) for k, a in g.items()}
+            wo = wo[:, sel]
+        m = act.size
+        if last and not sh.has_emission:
+            return cnt
+        sd = sh.shade(g, None, ws=ws)
+        if sd.emission is not None:
+            _wf.add_emission(act, slot, beta, np.ascontiguousarray(np.broadcast_to(sd.emission, (m, 3)), np.float64),
+                             radiance)
+        if last:
+            return cnt
+        F = sd.args[0]
+        dt = F.dtype
+        wox, woy, woz = (np.ascontiguousarray(wo[k], dt) for k in range(3))
+        pos, ng = g["position"], g["ng"]
+        ids = ws.get("ids", m, np.uint64)
+        ub = ws.get("ub", (3, m), dt)
+        nl = len(self.sampled)
+        wi, le = ws.get("wi", (m, 3), np.float64), ws.get("le", (m, 3), np.float64)
+        dist, lpdf = ws.get("dist", m, np.float64), ws.get("lpdf", m, np.float64)
+        delta = ws.get("delta", m, np.bool_)
+        wi32 = ws.get("wi32", (3, m), dt)
+        enc = self._enc_sampled
+        kinds, par = enc if enc is not None else (self._no_kinds, self._no_par)
+        _wf.group_setup(self.key, np.int64(dim + _D_LIGHT), np.int64(dim + _D_BSDF), act, slot, pid, pos, kinds, par,
+                        enc is not None, ids, ub, wi, le, dist, lpdf, delta, wi32)
+        # -- next-event estimation
+        if self.sampled:
+            if enc is None:
+                wi[:] = 0.0
+                le[:] = 0.0
+                dist[:] = np.inf
+                lpdf[:] = 0.0
+                delta[:] = False
+                self._sample_lights_py(dim, ids, pos, wi, le, dist, lpdf, delta)
+                wi32[:] = wi.T
+            f = ws.get("f", (4, m), dt)
+            mis = s.strategy == "mis"
+            kernels.eval_pdf_chunked(*sd.args, wox, woy, woz, wi32[0], wi32[1], wi32[2], f[0], f[1], f[2], f[3], mis)
+            so, sdir = ws.get("so", (m, 3), np.float32), ws.get("sdir", (m, 3), np.float32)
+            tmax, contrib = ws.get("tmax", m, np.float64), ws.get("contrib", (m, 3), np.float64)
+            target = ws.get("target", m, np.int64)
+            k = _wf.nee_shadow_rays(act, slot, beta, pos, ng, wi, le, dist, lpdf, delta, f, float(nl), mis,
+                                    self.eps, so, sdir, tmax, contrib, target)
+            if k:
+                occ = self._occluded(so[:k], sdir[:k], tmax[:k], c, out=ws.get("occ", k, np.bool_))
+                _wf.add_unoccluded(contrib[:k], target[:k], occ, radiance)
+        # -- BSDF sample, Russian roulette, the next rays
+        wi3, wt = ws.get("wi3", (3, m), dt), ws.get("wt", (3, m), dt)
+        pdf, lobe = ws.get("bpdf", m, dt), ws.get("lobe", m, np.int32)
+        kernels.sample_points(*sd.args, wox, woy, woz, ub[0], ub[1], ub[2], wi3[0], wi3[1], wi3[2], wt[0], wt[1],
+                              wt[2], pdf, lobe)
+        return _wf.continue_paths(act, slot, beta, pos, ng, wi3, wt, pdf, lobe, ids, self.key,
+                                  np.int64(dim + _D_RR), seg + 1 >= s.rr_depth, np.int64(seg), self.eps, albedo,
+                                  *nxt, np.int64(cnt))
+
     def _shade_hits(self, seg, dim, last, act, rows, g, sd, slot, pid, o, d, beta, radiance, alpha, albedo,
                     normal, depth, fwd, c):
         s = self.s
@@ -805,8 +1094,17 @@ class Integrator:
                      camera_and_bounce_rays=totals.rays, shadow_rays=totals.shadow_rays,
                      seconds=round(seconds, 4), paths_per_second=paths / seconds if seconds > 0 else None,
                      embree_seconds=round(totals.embree_s, 4),
-                     embree_fraction=totals.embree_s / (seconds * s.threads) if seconds > 0 else None)
+                     embree_fraction=totals.embree_s / (seconds * s.threads) if seconds > 0 else None,
+                     embree=self.embree_backend, path="general" if self.cutouts else "fast")
         return RenderResult(film.aovs(), stats)
+
+    @property
+    def embree_backend(self):
+        """How rays are cast: ``"embree4 nogil"`` (robust or not) or ``"embreex"``."""
+        if self._rt is None:
+            return "embreex"
+        from usdsmits.trace.embree import ROBUST
+        return "embree4 nogil" + (" robust" if ROBUST else "")
 
 
 def _subset_args(args, idx):
