@@ -1671,13 +1671,18 @@ def smits_to_single_layer(src, lobes=None):
     * each highlight keeps its cosine-weighted mean color (C⊥ + (C∥ − C⊥)/21) through
       ``specular_scale``·``specular_tint`` / ``reflection_scale``·``reflection_tint`` and its cone
       through ``specular_size`` / ``reflection_size``;
-    * ρ: a dielectric's from the diffuse lobe's ∥/⊥ split (r = ρ² is its Lambertian share), kept in
-      [0.11, 0.495] when both highlights carry energy (both lobe weights non-zero), ≥ 0.11 with a
-      specular lobe, ≤ 0.495 with a reflection lobe, ≤ ``RHO_MAX``; the diffuse keeps its mean color
+    * ρ: the energy-weighted roughness at which each lobe is natural (a highlight's cone from ρ
+      alone, a dielectric diffuse's ∥/⊥ split r = ρ²), so that the cheats stay near 1 and vary
+      smoothly across a standin's (filtered) textures; kept in [0.2, 0.4] when both highlights carry
+      energy (both lobe weights well above 0), ≥ 0.3 with the specular lobe only, ≤ 0.3 with the
+      reflection lobe only, ≤ ``RHO_MAX`` (a highlight under 1% of the highlight energy is folded
+      into the other); the diffuse keeps its mean color
       through ``color``·``diffuse_scale`` (a metal's diffuse takes the metal's color: dropped as
       ``diffuse_under_metal`` where it differed).
 
-    A single-layer isotropic source without transmission comes back exactly (to float round-off).
+    A single-layer isotropic source without transmission and with ρ in the ranges above comes back
+    exactly (to float round-off); elsewhere the cheats absorb the difference (the diffuse's ∥/⊥
+    split is then the only approximation).
     Points with transmitted light go through :func:`smits_to_openpbr` and :func:`openpbr_to_smits`
     (one layer with transmission); anisotropy and tilted normals are dropped as in the other fits.
     """
@@ -1720,16 +1725,29 @@ def smits_to_single_layer(src, lobes=None):
     c_perp_diel = np.clip(K.DIELECTRIC_REFLECTANCE * fns, 0.0, 1.0)
     c_perp_s = np.where(metal[:, None], c_perp_metal, c_perp_diel[:, None])
     c_perp_d = np.where(metal, 1.0, c_perp_diel)
-    # roughness from the diffuse split (dielectrics), then kept where both lobe weights live
+    # roughness: the energy-weighted ρ at which each lobe is natural (its cone from ρ alone, the
+    # dielectric diffuse's ∥/⊥ split r = ρ²), so that scales and sizes stay near 1 and vary smoothly
+    # from texel to texel (a standin's textures are filtered); then kept where the lobe weights are
+    # well away from 0 (w(ρ) = 1 − smoothstep(0.1, 0.5, ρ)): [0.2, 0.4] with both highlights, ≥ 0.3
+    # with the specular one only, ≤ 0.3 with the reflection one only
     dp, dq = _lum(Dp), _lum(Dq)
     q = np.where(dp > 1e-12, dq / np.maximum(dp, 1e-12), np.where(dq > 0, 1e6, 0.0))
     k2 = (1.0 - c_perp_d) ** 2
     r = q * k2 / (1.0 + q * k2)
-    rho = np.sqrt(np.clip(r, 0.0, 1.0))
-    rho = np.where(metal, 0.3, rho)
-    # (w(ρ) = 1 − smoothstep(0.1, 0.5, ρ): both lobe weights are non-zero only inside (0.1, 0.5))
-    rho = np.where(has_s & has_r, np.clip(rho, 0.11, 0.495),
-                   np.where(has_s, np.clip(rho, 0.11, RHO_MAX), np.where(has_r, np.minimum(rho, 0.495), rho)))
+    a_s, b_s = K.SPECULAR_CONE
+    a_r, b_r = K.REFLECTION_CONE
+    rho_s = np.clip((cone_s - a_s) / b_s, 0.0, 1.0)
+    rho_r = np.clip((cone_r - a_r) / b_r, 0.0, 1.0)
+    rho_d = np.sqrt(np.clip(r, 0.0, 1.0))
+    ed = np.where(metal, 0.0, _lum(Dp * (20.0 / 21.0) ** 2 + Dq))
+    tot = es + er + ed
+    rho = np.where(tot > 1e-12, (es * rho_s + er * rho_r + ed * rho_d) / np.maximum(tot, 1e-12), 0.5)
+    tot_h = np.maximum(es + er, 1e-12)
+    small_s, small_r = has_s & (es <= 0.01 * tot_h), has_r & (er <= 0.01 * tot_h)
+    has_s, has_r = has_s & ~small_s, has_r & ~small_r
+    Es, Er = Es + np.where((small_r & has_s)[:, None], Er, 0.0), Er + np.where((small_s & has_r)[:, None], Es, 0.0)
+    rho = np.where(has_s & has_r, np.clip(rho, 0.2, 0.4),
+                   np.where(has_s, np.clip(rho, 0.3, RHO_MAX), np.where(has_r, np.minimum(rho, 0.3), rho)))
     rho = np.minimum(rho, np.where(has_s | has_r, RHO_MAX, 1.0))
     r = rho * rho
     w = K.reflection_weight(rho)

@@ -326,7 +326,8 @@ def test_lacquered_metal_keeps_its_highlight_through_openpbr(roughness):
 
 def test_single_layer_fit_returns_one_layer_sources_exactly():
     """smits_to_single_layer inverts layer_lobes: one isotropic layer without transmission comes
-    back with the same lobes (BSDF L1 ~ 0), over many random layers at once."""
+    back with the same lobes (BSDF L1 ~ 0) where its roughness lies in the fit's ranges, and within
+    2% elsewhere (the diffuse's ∥/⊥ split), over many random layers at once."""
     rng = np.random.default_rng(3)
     n = 64
     metal = (rng.random(n) < 0.5).astype(float)
@@ -336,8 +337,14 @@ def test_single_layer_fit_returns_one_layer_sources_exactly():
     back, dropped = F.smits_to_single_layer(src)
     assert len(back.layers) == 1 and dropped == []
     e = F.conversion_errors_batch(src, back, render=False)
-    assert np.max(e["bsdf_rel_l1"]) < 2e-3, np.max(e["bsdf_rel_l1"])
-    assert np.max(e["albedo_rmse"]) < 2e-3
+    assert np.median(e["bsdf_rel_l1"]) < 2e-3 and np.max(e["bsdf_rel_l1"]) < 0.02, e["bsdf_rel_l1"]
+    assert np.max(e["albedo_rmse"]) < 0.02
+    # natural layers (no size cheat) with ρ in (0.2, 0.4): the fit's ρ is theirs, exact
+    rho = rng.uniform(0.21, 0.39, n)
+    nat = SmitsParams(color=rng.uniform(0.05, 0.95, (n, 3)), roughness=rho, metallic=metal,
+                      fresnel_normal_scale=rng.uniform(0.6, 1.8, n))
+    e = F.conversion_errors_batch(nat, F.smits_to_single_layer(nat)[0], render=False)
+    assert np.max(e["bsdf_rel_l1"]) < 2e-3 and np.max(e["albedo_rmse"]) < 2e-3, e
 
 
 def test_single_layer_fit_of_stacks_beats_the_openpbr_detour():
@@ -368,3 +375,29 @@ def test_single_layer_fit_keeps_transmission_through_openpbr():
     assert t[0] > 0.3 and t[1] == 0.0
     e = F.conversion_errors_batch(src, back, render=False)
     assert e["bsdf_rel_l1"][1] < 2e-3 and e["albedo_rmse"][0] < 0.1, e
+
+
+def test_single_layer_fit_survives_texture_filtering():
+    """A standin's one-layer textures are filtered (bilinear, MIP): the mean of two neighbouring
+    texels' fitted inputs must look like the source between them. Dirt fading in over blue paint
+    under a clear coat (the painted-metal example): every midpoint of a presence ramp against the
+    source at the mid presence."""
+    paint = SmitsParams(color=(0.08, 0.22, 0.45), roughness=0.35)
+    dirt = SmitsParams(color=(0.2, 0.16, 0.12), roughness=0.95)
+    oil = SmitsParams(color=(1, 1, 1), roughness=0.05, transmission=1.0)
+    p = np.linspace(0.0, 1.0, 41)
+
+    def stack(pres):
+        return Stack([Layer(paint), Layer(dirt, presence=pres), Layer(oil, mode="coat")])
+
+    fitted, _ = F.smits_to_single_layer(stack(p))
+    b = fitted.layers[0].params.broadcast(len(p))
+    mid = SmitsParams(**{k: 0.5 * (np.asarray(v, np.float64)[1:] + np.asarray(v, np.float64)[:-1])
+                         if k != "thin" else np.asarray(v)[1:] for k, v in b.items()})
+    e = F.conversion_errors_batch(stack(0.5 * (p[1:] + p[:-1])), mid, render=False)["bsdf_rel_l1"]
+    # the fit itself at the ramp's points (a clear coat over a dielectric is the one-layer fit's weak
+    # case: both highlights share one Fresnel ratio); filtering must add little to it
+    at = F.conversion_errors_batch(stack(p), fitted, render=False)["bsdf_rel_l1"]
+    assert np.all(e <= np.maximum(at[1:], at[:-1]) + 0.03), (e, at)
+    for name in ("specular_scale", "reflection_scale", "specular_size", "reflection_size"):
+        assert np.max(b[name]) < 12, (name, np.max(b[name]))
