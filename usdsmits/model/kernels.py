@@ -18,7 +18,9 @@ from __future__ import annotations
 import math
 
 import numba
+import numba.extending
 import numpy as np
+from llvmlite import ir as llvm_ir
 
 from usdsmits.model import layout as L
 from usdsmits.model.aniso_norm import aniso_norm_dir
@@ -44,6 +46,18 @@ _inline = dict(_jit, inline="always")
 _SLOT_KIND = np.array(L.SLOT_KIND, dtype=np.int32)
 
 
+@numba.extending.intrinsic
+def _pow2(typingctx, n):
+    """2ⁿ for an integer-valued double n in [−1022, 1023], built from its exponent bits (vectorizes)."""
+    sig = numba.types.float64(numba.types.float64)
+
+    def codegen(context, builder, signature, args):
+        i64 = llvm_ir.IntType(64)
+        e = builder.add(builder.fptosi(args[0], i64), llvm_ir.Constant(i64, 1023))
+        return builder.bitcast(builder.shl(e, llvm_ir.Constant(i64, 52)), llvm_ir.DoubleType())
+    return sig, codegen
+
+
 @numba.njit(**_inline)
 def exp_neg(x):
     """exp(x) for x ≤ 0 (clamped at −87), relative error below 1e-8."""
@@ -53,16 +67,9 @@ def exp_neg(x):
     y = (t - n) * LN2
     p = 1.0 + y * (1.0 + y * (0.5 + y * (1.0 / 6.0 + y * (1.0 / 24.0 + y * (
         1.0 / 120.0 + y * (1.0 / 720.0 + y * (1.0 / 5040.0)))))))
-    m = int(-n)
-    s = 1.0
-    s *= 0.5 if m & 1 else 1.0
-    s *= 0.25 if m & 2 else 1.0
-    s *= 0.0625 if m & 4 else 1.0
-    s *= 0.00390625 if m & 8 else 1.0
-    s *= 1.52587890625e-05 if m & 16 else 1.0
-    s *= 2.3283064365386963e-10 if m & 32 else 1.0
-    s *= 5.421010862427522e-20 if m & 64 else 1.0
-    return p * s
+    # 2ⁿ exactly (n in [−126, 0]); a product of seven bit-selected powers of two gave the same bits
+    # at twice the cost
+    return p * _pow2(n)
 
 
 @numba.njit(**_inline)
@@ -581,7 +588,8 @@ def albedo_points(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, wox
 # table lookups (this LLVM emits no gathers for this CPU). So chunks are
 # sliced into 1-D views iterated with ``range(m)``, lobe parameters are
 # scalars (shared lobe set) or 1-D rows (per point), and the normalization
-# lookups run in a short scalar pass of their own before the vectorized pass.
+# lookups run in a short pass of their own before the vectorized pass (for a
+# shared lobe set, one pass for all the highlights of a group: see below).
 
 CHUNK = 1024
 
@@ -628,22 +636,6 @@ def _diffuse_pdf_vec(csr, csg, csb, cmr, cmg, cmb, nx, ny, nz, face_on, wox, woy
         sel = max(cs * (1.0 - pow5(1.0 - mo)) * DIFFUSE_AVERAGE + cm, 0.0) * face_on[k] if mo > 0.0 else 0.0
         sel_tot[k] += sel
         pdf_acc[k] += sel * mi * INV_PI if mi > 0.0 else 0.0
-
-
-@numba.njit(**_jit)
-def _norm_pass_row(row, nx, ny, nz, wox, woy, woz, wix, wiy, wiz, nn):
-    """N(μi)·N(μo) from one lobe's 1-D table row (shared lobe set): scalar, short."""
-    m = row.size - 1
-    for k in range(nn.size):
-        mo = min(max(nx * wox[k] + ny * woy[k] + nz * woz[k], 0.0), 1.0)
-        mi = min(max(nx * wix[k] + ny * wiy[k] + nz * wiz[k], 0.0), 1.0)
-        xo = math.sqrt(mo) * m
-        xi = math.sqrt(mi) * m
-        io = min(int(xo), m - 1)
-        ii = min(int(xi), m - 1)
-        fo = xo - io
-        fi = xi - ii
-        nn[k] = (row[ii] + (row[ii + 1] - row[ii]) * fi) * (row[io] + (row[io + 1] - row[io]) * fo)
 
 
 @numba.njit(**_jit)
@@ -738,6 +730,242 @@ def _highlight_pdf_vec(cpr, cpg, cpb, car, cag, cab, p, nx, ny, nz, face_on, wox
         pdf_acc[k] += sel * lpdf
 
 
+# --- shared lobe set: isotropic highlights in groups ----------------------------------------------
+#
+# With a lobe set shared by the batch, the isotropic highlights of one face and frame (normal,
+# tangent) see the same μo, μi and half vector; only p, the table row and the colors differ. A
+# collapsed stack fills more of them (2 specular + 2 reflection against 1 + 1 for one layer), so
+# the work that does not depend on the lobe runs once per chunk and group, not once per lobe:
+#
+# - :func:`_frame_pass`: sin²θh, the Schlick blend (1 − h·wo)⁵, the geometric factor
+#   μi/(μi + μo − μi·μo) (zero below either horizon or on the other face) and the table cells and
+#   weights of √μo, √μi;
+# - :func:`_norm_lookup`: N(μi)·N(μo) of all the group's lobes at once, times d4 (the D
+#   normalization, a per-lobe constant) and the geometric factor, from a table that holds the
+#   lobes' rows side by side: a point's lookups are a few vector loads (:func:`_lane_lookup`), not
+#   four scalar gathers and index computations a lobe;
+# - :func:`_highlight_group`: per lobe only exp(−p·sin²θh) and its colors, all lobes in one
+#   vectorized loop (the frame and the outputs read once), summed in double and rounded to the
+#   output type once.
+#
+# Cost (one thread, 10⁶ directions, this machine): the collapsed 8-layer stack's two extra
+# highlights add ~2 ms to a ~14 ms kernel; one lobe at a time they added ~28 ms to ~34 ms.
+# The values are those of :func:`_highlight_vec` one lobe after the other, to float32 round-off
+# (float32: its own exp, :func:`_exp2_nonpos`, N not rounded to float32 on the way, and one rounding
+# a group instead of one a lobe: ≤ 2 ulps; float64: the same exp as the general path, ~1e-16).
+# Groups keep the slot order (a run of a face's isotropic highlights with one frame; another slot
+# in between starts a new group).
+
+
+@numba.njit(**_jit)
+def _frame_pass(nx, ny, nz, n_x, face_same, wox, woy, woz, wix, wiy, wiz, s2, f5, geo, ii, fi, io, fo):
+    """The lobe-independent part of the isotropic highlights of one frame (see above)."""
+    mx = n_x - 1
+    for k in range(face_same.size):
+        ox = wox[k]
+        oy = woy[k]
+        oz = woz[k]
+        ix = wix[k]
+        iy = wiy[k]
+        iz = wiz[k]
+        mo = nx * ox + ny * oy + nz * oz
+        mi = nx * ix + ny * iy + nz * iz
+        hx = ox + ix
+        hy = oy + iy
+        hz = oz + iz
+        inv = 1.0 / math.sqrt(max(hx * hx + hy * hy + hz * hz, 1e-30))
+        hn = (hx * nx + hy * ny + hz * nz) * inv
+        hwo = (hx * ox + hy * oy + hz * oz) * inv
+        s2[k] = max(1.0 - hn * hn, 0.0)
+        f5[k] = pow5(max(0.0, 1.0 - hwo))
+        ok = (mo > 0.0) & (mi > 0.0)
+        geo[k] = face_same[k] * mi / max(mi + mo - mi * mo, 1e-30) if ok else 0.0
+        xo = math.sqrt(min(max(mo, 0.0), 1.0)) * mx
+        xi = math.sqrt(min(max(mi, 0.0), 1.0)) * mx
+        jo = min(int(xo), mx - 1)
+        ji = min(int(xi), mx - 1)
+        io[k] = jo
+        ii[k] = ji
+        fo[k] = xo - jo
+        fi[k] = xi - ji
+
+
+GROUP = 4  # highlight slots of a face (the table layout of _norm_lookup assumes 4)
+
+
+def _lane_lookup(lanes):
+    """An intrinsic: lanes l < ``lanes`` of (tab[a+l] + tab[a+4+l]·wa)·(tab[b+l] + tab[b+4+l]·wb)·d4[l]·g,
+    computed as one vector (numba runs no SLP vectorizer, and LLVM emits no gathers for this CPU, so
+    lookups vectorized across points or across lobes are otherwise scalar code). No bounds check: the
+    caller keeps a, b ≤ len(tab) − 8 and len(d4) ≥ lanes."""
+
+    @numba.extending.intrinsic
+    def lookup(typingctx, tab, a, b, wa, wb, d4, g):
+        for arr in (tab, d4):
+            if not (isinstance(arr, numba.types.Array) and arr.ndim == 1 and arr.layout == "C"
+                    and arr.dtype == numba.types.float64):
+                return None
+        sig = numba.types.UniTuple(numba.types.float64, lanes)(tab, numba.types.intp, numba.types.intp,
+                                                               numba.types.float64, numba.types.float64, d4,
+                                                               numba.types.float64)
+
+        def codegen(context, builder, signature, args):
+            tab_v, a, b, wa, wb, d4_v, g = args
+            data = context.make_array(signature.args[0])(context, builder, tab_v).data
+            d4_data = context.make_array(signature.args[5])(context, builder, d4_v).data
+            vt = llvm_ir.VectorType(llvm_ir.DoubleType(), lanes)
+            i32 = llvm_ir.IntType(32)
+            fast = ("fast",)
+
+            def load(ptr, i):
+                return builder.load(builder.bitcast(builder.gep(ptr, [i], inbounds=True), vt.as_pointer()), align=8)
+
+            def splat(x):
+                v = builder.insert_element(llvm_ir.Constant(vt, llvm_ir.Undefined), x, llvm_ir.Constant(i32, 0))
+                return builder.shuffle_vector(v, llvm_ir.Constant(vt, llvm_ir.Undefined),
+                                              llvm_ir.Constant(llvm_ir.VectorType(i32, lanes), [0] * lanes))
+
+            four = llvm_ir.Constant(a.type, 4)
+            xa = builder.fadd(load(data, a), builder.fmul(load(data, builder.add(a, four)), splat(wa), flags=fast),
+                              flags=fast)
+            xb = builder.fadd(load(data, b), builder.fmul(load(data, builder.add(b, four)), splat(wb), flags=fast),
+                              flags=fast)
+            scale = builder.fmul(load(d4_data, llvm_ir.Constant(a.type, 0)), splat(g), flags=fast)
+            r = builder.fmul(builder.fmul(xa, xb, flags=fast), scale, flags=fast)
+            return context.make_tuple(builder, signature.return_type,
+                                      [builder.extract_element(r, llvm_ir.Constant(i32, l)) for l in range(lanes)])
+        return sig, codegen
+    return lookup
+
+
+_lookup2 = _lane_lookup(2)
+_lookup4 = _lane_lookup(4)
+
+
+@numba.njit(**_jit)
+def _norm_lookup(n_l, tab, d4, ii, fi, io, fo, geo, nng):
+    """d4·N(μi)·N(μo)·geometry of the ``n_l`` (≤ 4) lobes of a group, one pass.
+
+    ``tab[8j:8j+8]`` holds the four lobes' table values at cell j, then their differences to cell
+    j + 1, so a point's lookups are contiguous loads, done as one vector (:func:`_lane_lookup`)."""
+    if n_l <= 2:
+        for k in range(ii.size):
+            r0, r1 = _lookup2(tab, ii[k] * 8, io[k] * 8, fi[k], fo[k], d4, geo[k])
+            nng[0, k] = r0
+            nng[1, k] = r1
+    else:
+        for k in range(ii.size):
+            r0, r1, r2, r3 = _lookup4(tab, ii[k] * 8, io[k] * 8, fi[k], fo[k], d4, geo[k])
+            nng[0, k] = r0
+            nng[1, k] = r1
+            nng[2, k] = r2
+            nng[3, k] = r3
+
+
+# 2^f on |f| ≤ 1/2, degree 6, relative error 1.9e-9 (minimax by Lawson iterations)
+_EXP2_C = (1.000000000554173, 0.6931472057374551, 0.24022646890606045, 0.05550328776557625,
+           0.00961848895869489, 0.0013399931384741803, 0.0001534581196550253)
+
+
+@numba.njit(**_inline)
+def _exp2_nonpos(t):
+    """2^t for t ≤ 0, clamped at −87·log₂e (where :func:`exp_neg` clamps): round to nearest and a
+    degree-6 minimax polynomial, relative error 2e-9 (exp_neg: 7e-9), five operations fewer."""
+    t = max(t, -87.0 * LOG2E)
+    n = np.rint(t)
+    f = t - n
+    p = _EXP2_C[0] + f * (_EXP2_C[1] + f * (_EXP2_C[2] + f * (_EXP2_C[3] + f * (_EXP2_C[4] + f * (
+        _EXP2_C[5] + f * _EXP2_C[6])))))
+    return p * _pow2(n)
+
+
+def _lobe_exp(c, s, like):  # pragma: no cover - replaced by the overload below inside jitted code
+    return math.exp(-c[6] * s)
+
+
+@numba.extending.overload(_lobe_exp, inline="always")
+def _lobe_exp_overload(c, s, like):
+    """exp(−p·sin²θh) of a group lobe: :func:`_exp2_nonpos` for float32 outputs, :func:`exp_neg` (the
+    general path's exp) for float64 ones, so that double-precision results stay those of the general
+    path to ~1e-12."""
+    if like.dtype == numba.types.float32:
+        return lambda c, s, like: _exp2_nonpos(-c[7] * s)
+    return lambda c, s, like: exp_neg(-c[6] * s)
+
+
+@numba.njit(**_inline)
+def _lobe_add(c, s, nng, f, r, gg, b, like):
+    """(r, g, b) plus one isotropic highlight; ``c`` = (C⊥ rgb, C∥ − C⊥ rgb, p, p·log₂e), s = sin²θh ≥ 0,
+    nng = d4·N(μi)·N(μo)·geometry; ``like`` the output array (its type picks the exp)."""
+    lobe = _lobe_exp(c, s, like) * nng
+    return r + lobe * (c[0] + c[3] * f), gg + lobe * (c[1] + c[4] * f), b + lobe * (c[2] + c[5] * f)
+
+
+@numba.njit(**_jit)
+def _highlight_group(n_l, c0, c1, c2, c3, s2, f5, nng, out_r, out_g, out_b):
+    """The ``n_l`` lobes of a group from their frame's pass, in one loop over the points: the values of
+    :func:`_highlight_vec`, summed in double and rounded to the output type once (not once a lobe).
+    One loop per lobe count: a loop over the lobes inside the loop over the points does not vectorize."""
+    nn0 = nng[0]
+    nn1 = nng[1]
+    nn2 = nng[2]
+    nn3 = nng[3]
+    if n_l == 1:
+        for k in range(s2.size):
+            s = s2[k]
+            f = f5[k]
+            r, gg, b = _lobe_add(c0, s, nn0[k], f, np.float64(out_r[k]), np.float64(out_g[k]),
+                                 np.float64(out_b[k]), out_r)
+            out_r[k] = r
+            out_g[k] = gg
+            out_b[k] = b
+    elif n_l == 2:
+        for k in range(s2.size):
+            s = s2[k]
+            f = f5[k]
+            r, gg, b = _lobe_add(c0, s, nn0[k], f, np.float64(out_r[k]), np.float64(out_g[k]),
+                                 np.float64(out_b[k]), out_r)
+            r, gg, b = _lobe_add(c1, s, nn1[k], f, r, gg, b, out_r)
+            out_r[k] = r
+            out_g[k] = gg
+            out_b[k] = b
+    elif n_l == 3:
+        for k in range(s2.size):
+            s = s2[k]
+            f = f5[k]
+            r, gg, b = _lobe_add(c0, s, nn0[k], f, np.float64(out_r[k]), np.float64(out_g[k]),
+                                 np.float64(out_b[k]), out_r)
+            r, gg, b = _lobe_add(c1, s, nn1[k], f, r, gg, b, out_r)
+            r, gg, b = _lobe_add(c2, s, nn2[k], f, r, gg, b, out_r)
+            out_r[k] = r
+            out_g[k] = gg
+            out_b[k] = b
+    else:
+        for k in range(s2.size):
+            s = s2[k]
+            f = f5[k]
+            r, gg, b = _lobe_add(c0, s, nn0[k], f, np.float64(out_r[k]), np.float64(out_g[k]),
+                                 np.float64(out_b[k]), out_r)
+            r, gg, b = _lobe_add(c1, s, nn1[k], f, r, gg, b, out_r)
+            r, gg, b = _lobe_add(c2, s, nn2[k], f, r, gg, b, out_r)
+            r, gg, b = _lobe_add(c3, s, nn3[k], f, r, gg, b, out_r)
+            out_r[k] = r
+            out_g[k] = gg
+            out_b[k] = b
+
+
+@numba.njit(**_inline)
+def _group_colors(F, slot_row, grp_slots, grp_n, g, l):
+    """(C⊥ rgb, C∥ − C⊥ rgb, p, p·log₂e) in double of lobe l of group g (lobe 0's if it has fewer)."""
+    r = slot_row[grp_slots[g, l if l < grp_n[g] else 0]]
+    cpr = F[r, 0]
+    cpg = F[r + 1, 0]
+    cpb = F[r + 2, 0]
+    return (np.float64(cpr), np.float64(cpg), np.float64(cpb), np.float64(F[r + 3, 0] - cpr),
+            np.float64(F[r + 4, 0] - cpg), np.float64(F[r + 5, 0] - cpb), np.float64(F[r + L.F_P_T, 0]),
+            np.float64(F[r + L.F_P_T, 0]) * LOG2E)
+
+
 @numba.njit(**_jit)
 def _generic_chunk(kind, F, row, fr, stride, sgn, lo, hi, same, face_on, norm_tab, fresnel_tab, aniso_tab,
                    wox, woy, woz, wix, wiy, wiz, out_r, out_g, out_b, sel_tot, pdf_acc, want_pdf):
@@ -768,9 +996,9 @@ def _isotropic(F, row, stride, n):
 
 @numba.njit(**_jit)
 def _slot_chunk(kind, iso, F, row, fr, stride, sgn, lo, hi, same, on, face_same, norm_tab, fresnel_tab, aniso_tab,
-                rows1d, s, wox, woy, woz, wix, wiy, wiz, a, b, c, d, e, f, o_r, o_g, o_b, sel_tot, pdf_acc, nn,
-                want_pdf):
-    """One slot over one chunk: vectorized for diffuse and isotropic highlights."""
+                wox, woy, woz, wix, wiy, wiz, a, b, c, d, e, f, o_r, o_g, o_b, sel_tot, pdf_acc, nn, want_pdf):
+    """One slot over one chunk: vectorized for diffuse and isotropic highlights (a shared lobe set's
+    isotropic highlights go through their group instead, see :func:`_frame_pass`)."""
     if kind == L.KIND_DIFFUSE or (kind == L.KIND_HIGHLIGHT and iso):
         if stride == 0:
             c0 = F[row, 0]
@@ -782,16 +1010,9 @@ def _slot_chunk(kind, iso, F, row, fr, stride, sgn, lo, hi, same, on, face_same,
             nx = sgn * F[fr, 0]
             ny = sgn * F[fr + 1, 0]
             nz = sgn * F[fr + 2, 0]
-            if kind == L.KIND_DIFFUSE:
-                _diffuse_vec(c0, c1, c2, c3, c4, c5, nx, ny, nz, face_same, a, b, c, d, e, f, o_r, o_g, o_b)
-                if want_pdf:
-                    _diffuse_pdf_vec(c0, c1, c2, c3, c4, c5, nx, ny, nz, on, a, b, c, d, e, f, sel_tot, pdf_acc)
-            else:
-                p = F[row + L.F_P_T, 0]
-                _norm_pass_row(rows1d[s], nx, ny, nz, a, b, c, d, e, f, nn)
-                _highlight_vec(c0, c1, c2, c3, c4, c5, p, nx, ny, nz, nn, face_same, a, b, c, d, e, f, o_r, o_g, o_b)
-                if want_pdf:
-                    _highlight_pdf_vec(c0, c1, c2, c3, c4, c5, p, nx, ny, nz, on, a, b, c, d, e, f, sel_tot, pdf_acc)
+            _diffuse_vec(c0, c1, c2, c3, c4, c5, nx, ny, nz, face_same, a, b, c, d, e, f, o_r, o_g, o_b)
+            if want_pdf:
+                _diffuse_pdf_vec(c0, c1, c2, c3, c4, c5, nx, ny, nz, on, a, b, c, d, e, f, sel_tot, pdf_acc)
         else:
             c0 = F[row, lo:hi]
             c1 = F[row + 1, lo:hi]
@@ -830,6 +1051,9 @@ def _eval_pdf_chunked(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab,
     iso = np.zeros(L.N_SLOTS, dtype=np.bool_)
     n_x = norm_tab.shape[1]
     rows1d = np.zeros((L.N_SLOTS, n_x), dtype=F.dtype)
+    # shared lobe set: isotropic highlights go in groups (see _frame_pass); d4 = p/(4π(1 − e^−p))
+    shared_hl = np.zeros(L.N_SLOTS, dtype=np.bool_)
+    d4 = np.zeros(L.N_SLOTS, dtype=np.float64)
     for s in range(L.N_SLOTS):
         if slot_row[s] >= 0 and _SLOT_KIND[s % L.SLOTS_PER_FACE] == L.KIND_HIGHLIGHT:
             iso[s] = _isotropic(F, slot_row[s], stride, n)
@@ -839,6 +1063,46 @@ def _eval_pdf_chunked(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab,
                     coord = F[slot_row[s] + L.F_TABLE, 0]
                     mu = (ix / (n_x - 1)) ** 2
                     rows1d[s, ix] = table_lookup(norm_tab, coord, mu)
+                if iso[s]:
+                    shared_hl[s] = True
+                    p = F[slot_row[s] + L.F_P_T, 0]
+                    d4[s] = p * (0.25 * INV_PI) / (1.0 - exp_neg(-p))
+    # the groups: runs of one face's shared isotropic highlights with one frame, in slot order, each
+    # evaluated where its first slot comes; grp_tab[g, j] = the lobes' table rows at cell j, then
+    # their differences to cell j + 1 (as the per-lobe lookup took them)
+    grp_first = np.full(L.N_SLOTS, -1, dtype=np.int64)
+    grp_skip = np.zeros(L.N_SLOTS, dtype=np.bool_)
+    grp_slots = np.zeros((L.N_SLOTS, GROUP), dtype=np.int64)
+    grp_n = np.zeros(L.N_SLOTS, dtype=np.int64)
+    n_groups = 0
+    for face in range(2):
+        cur = -1
+        for slot in range(L.SLOTS_PER_FACE):
+            s = face * L.SLOTS_PER_FACE + slot
+            if slot_row[s] < 0:
+                continue
+            if not shared_hl[s]:
+                cur = -1
+            elif cur >= 0 and slot_frame[s] == slot_frame[grp_slots[cur, 0]] and grp_n[cur] < GROUP:
+                grp_slots[cur, grp_n[cur]] = s
+                grp_n[cur] += 1
+                grp_skip[s] = True
+            else:
+                cur = n_groups
+                n_groups += 1
+                grp_first[s] = cur
+                grp_slots[cur, 0] = s
+                grp_n[cur] = 1
+    grp_tab = np.zeros((max(n_groups, 1), n_x * 2 * GROUP), dtype=np.float64)
+    grp_d4 = np.zeros((max(n_groups, 1), GROUP), dtype=np.float64)
+    for g in range(n_groups):
+        for l in range(grp_n[g]):
+            s = grp_slots[g, l]
+            grp_d4[g, l] = d4[s]
+            for ix in range(n_x):
+                grp_tab[g, ix * 2 * GROUP + l] = rows1d[s, ix]
+                if ix + 1 < n_x:
+                    grp_tab[g, ix * 2 * GROUP + GROUP + l] = rows1d[s, ix + 1] - rows1d[s, ix]
     for ci in numba.prange(n_chunks):
         lo = ci * CHUNK
         hi = min(n, lo + CHUNK)
@@ -859,6 +1123,10 @@ def _eval_pdf_chunked(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab,
         nn = np.empty(m, dtype=F.dtype)
         on = np.empty(m, dtype=F.dtype)
         face_same = np.empty(m, dtype=F.dtype)
+        mf = m if n_groups > 0 else 0
+        frame = np.empty((5, mf), dtype=np.float64)  # sin²θh, (1 − h·wo)⁵, geometry, table weights
+        cells = np.empty((2, mf), dtype=np.int32)
+        nng = np.empty((GROUP, mf), dtype=np.float64)  # d4·N(μi)·N(μo)·geometry per lobe of a group
         n_front = 0
         for k in range(m):
             j = (lo + k) * stride
@@ -880,10 +1148,32 @@ def _eval_pdf_chunked(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab,
             for slot in range(L.SLOTS_PER_FACE):
                 s = face * L.SLOTS_PER_FACE + slot
                 row = slot_row[s]
-                if row < 0:
+                if row < 0 or grp_skip[s]:
+                    continue
+                g = grp_first[s]
+                if g >= 0:
+                    fr = slot_frame[s]
+                    nx = sgn * F[fr, 0]
+                    ny = sgn * F[fr + 1, 0]
+                    nz = sgn * F[fr + 2, 0]
+                    _frame_pass(nx, ny, nz, n_x, face_same, a, b, c, d, e, f, frame[0], frame[1], frame[2],
+                                cells[0], frame[3], cells[1], frame[4])
+                    _norm_lookup(grp_n[g], grp_tab[g], grp_d4[g], cells[0], frame[3], cells[1], frame[4], frame[2],
+                                 nng)
+                    _highlight_group(grp_n[g], _group_colors(F, slot_row, grp_slots, grp_n, g, 0),
+                                     _group_colors(F, slot_row, grp_slots, grp_n, g, 1),
+                                     _group_colors(F, slot_row, grp_slots, grp_n, g, 2),
+                                     _group_colors(F, slot_row, grp_slots, grp_n, g, 3),
+                                     frame[0], frame[1], nng, o_r, o_g, o_b)
+                    if want_pdf:
+                        for l in range(grp_n[g]):
+                            r = slot_row[grp_slots[g, l]]
+                            _highlight_pdf_vec(F[r, 0], F[r + 1, 0], F[r + 2, 0], F[r + 3, 0], F[r + 4, 0],
+                                               F[r + 5, 0], F[r + L.F_P_T, 0], nx, ny, nz, on, a, b, c, d, e, f,
+                                               sel_tot, pdf_acc)
                     continue
                 _slot_chunk(_SLOT_KIND[slot], iso[s], F, row, slot_frame[s], stride, sgn, lo, hi, same, on,
-                            face_same, norm_tab, fresnel_tab, aniso_tab, rows1d, s, wox, woy, woz, wix, wiy, wiz,
+                            face_same, norm_tab, fresnel_tab, aniso_tab, wox, woy, woz, wix, wiy, wiz,
                             a, b, c, d, e, f, o_r, o_g, o_b, sel_tot, pdf_acc, nn, want_pdf)
         if want_pdf:
             for k in range(m):

@@ -1,0 +1,157 @@
+"""The chunked eval kernel's grouped path for lobe sets shared by a batch (kernels._frame_pass,
+_norm_lookup, _highlight_group) against the general paths it replaces: the per-slot vectorized
+loop (a lobe set with its fields per point) and the per-point scalar loop."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+import usdsmits as us
+from usdsmits import Layer, Stack
+from usdsmits.model import kernels
+from usdsmits.model.lobes import LobeSet
+
+COPPER = us.SmitsParams(color=(0.955, 0.637, 0.538), roughness=0.1, metallic=1.0)
+LACQUER = us.SmitsParams(color=(1, 1, 1), roughness=0.0, transmission=1.0)
+PAINT = us.SmitsParams(color=(0.7, 0.1, 0.1), roughness=0.6)
+
+
+def _eight_layers():
+    """The collapsed 8-layer stack of bench/layering_cost.py (2 specular + 2 reflection lobes)."""
+    rng = np.random.default_rng(0)
+    layers = [Layer(us.SmitsParams(color=(0.9, 0.6, 0.5), roughness=0.2, metallic=1.0))]
+    for k in range(1, 8):
+        mode = "coat" if k % 2 else "over"
+        params = us.SmitsParams(color=rng.uniform(0.2, 0.9, 3), roughness=float(rng.uniform(0.0, 0.9)),
+                                transmission=1.0 if mode == "coat" else 0.0)
+        layers.append(Layer(params, presence=float(rng.uniform(0.2, 0.9)), mode=mode))
+    return Stack(layers).collapse()
+
+
+CASES = {
+    "one_layer": lambda: us.lobes_from_params(us.SmitsParams(color=(0.9, 0.6, 0.5), roughness=0.2, metallic=1.0)),
+    "mirror_metal": lambda: us.lobes_from_params(us.SmitsParams(color=(0.9, 0.6, 0.5), roughness=0.0,
+                                                                metallic=1.0)),
+    "glass": lambda: us.lobes_from_params(us.SmitsParams(roughness=0.3, transmission=1.0)),
+    "eight_layers": _eight_layers,
+    # highlights with two frames (a bumped metal under a smooth lacquer): one group per frame
+    "bumped_coat": lambda: Stack([Layer(COPPER, normal=(0.3, -0.2, 1.0)), Layer(LACQUER, mode="coat")]).collapse(),
+    # frames A, B, A in slot order: three groups, evaluated in slot order
+    "frames_interleaved": lambda: Stack([Layer(COPPER), Layer(PAINT, presence=0.5),
+                                         Layer(LACQUER, mode="coat", normal=(0.1, 0.2, 1.0))]).collapse(),
+    # an anisotropic highlight between isotropic ones goes through the general path
+    "anisotropic_between": lambda: _with_anisotropic_specular1(_eight_layers()),
+}
+
+
+def _with_anisotropic_specular1(lobes):
+    d = dict(lobes.lobes)
+    s = d[2]
+    d[2] = dataclasses.replace(s, p_t=np.asarray(s.p_t) * 2.0, p_b=np.asarray(s.p_b) * 0.5)
+    return LobeSet(d, lobes.face_normal, dtype=lobes.dtype)
+
+
+def _tiled(lobes, n):
+    """The same lobe set with its fields repeated over n points (the per-point, per-slot path)."""
+    def rep(a):
+        return None if a is None else np.repeat(np.atleast_1d(np.asarray(a, np.float64))[:1], n, axis=0)
+    d = {k: dataclasses.replace(l, **{f.name: rep(getattr(l, f.name)) for f in dataclasses.fields(l)})
+         for k, l in lobes.lobes.items()}
+    return LobeSet(d, np.repeat(lobes.face_normal[:1], n, axis=0), dtype=lobes.dtype)
+
+
+def _directions(seed, n):
+    """Unit vectors over the whole sphere (both faces, wi on either side)."""
+    v = np.random.default_rng(seed).normal(size=(n, 3))
+    return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def _kernel(fn, lobes, wo, wi, want_pdf=True):
+    dt = lobes.dtype
+    soa = [np.ascontiguousarray(a, dtype=dt) for a in (*wo.T, *wi.T)]
+    out = np.empty((4, wo.shape[0]), dt)
+    fn(*lobes.kernel_args(), *soa, out[0], out[1], out[2], out[3], want_pdf)
+    return out
+
+
+N = 3001  # not a multiple of the chunk: the padded tail goes through the same path
+
+
+# The per-point path takes h·n in float32 when the normal is a float32 field (sharp lobes around a
+# bumped normal: up to 2.5e-4 relative, before and after the grouped path came); the shared path in
+# double. Elsewhere the two agree to float32 round-off.
+F32_RTOL = {"bumped_coat": 5e-4}
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_grouped_highlights_match_the_per_slot_path(name, dtype):
+    rtol = F32_RTOL.get(name, 1e-6) if dtype == np.float32 else 1e-12
+    shared = CASES[name]().astype(dtype)
+    assert shared.n_points == 1
+    wo = _directions(1, N)
+    wi = _directions(2, N)
+    fast = _kernel(kernels.eval_pdf_chunked, shared, wo, wi)
+    general = _kernel(kernels.eval_pdf_chunked, _tiled(shared, N), wo, wi)
+    scale = np.abs(general[:3]).max()
+    assert scale > 0
+    np.testing.assert_allclose(fast[:3], general[:3], rtol=rtol, atol=rtol * 1e-3 * scale)
+    np.testing.assert_allclose(fast[3], general[3], rtol=rtol, atol=rtol * 1e-3 * np.abs(general[3]).max())
+    # eval without the pdf gives the same values
+    np.testing.assert_array_equal(_kernel(kernels.eval_pdf_chunked, shared, wo, wi, want_pdf=False)[:3], fast[:3])
+
+
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_grouped_highlights_match_the_scalar_path_in_double(name):
+    shared = CASES[name]().astype(np.float64)
+    wo = _directions(3, N)
+    wi = _directions(4, N)
+    fast = _kernel(kernels.eval_pdf_chunked, shared, wo, wi)
+    scalar = _kernel(kernels.eval_pdf_points, shared, wo, wi)
+    scale = np.abs(scalar[:3]).max()
+    np.testing.assert_allclose(fast[:3], scalar[:3], rtol=1e-10, atol=1e-13 * scale)
+
+
+@pytest.mark.parametrize("name", ["eight_layers", "frames_interleaved"])
+def test_grouped_result_of_a_point_does_not_depend_on_the_batch(name):
+    lobes = CASES[name]()
+    wo = _directions(5, 2500)
+    wi = _directions(6, 2500)
+    whole = us.eval_bsdf(lobes, wo, wi)
+    for lo, hi in ((0, 7), (1000, 2100), (2047, 2500)):
+        np.testing.assert_array_equal(us.eval_bsdf(lobes, wo[lo:hi], wi[lo:hi]), whole[lo:hi])
+
+
+def test_exp2_nonpos_accuracy_and_clamp():
+    import numba
+
+    @numba.njit
+    def run(t):
+        out = np.empty_like(t)
+        for k in range(t.size):
+            out[k] = kernels._exp2_nonpos(t[k])
+        return out
+
+    t = -np.concatenate([np.linspace(0.0, 87.0 * math.log2(math.e), 200001), [0.0, 1e-300, 0.5, 1.5]])
+    rel = np.abs(run(t) / np.exp2(t) - 1.0)
+    assert rel.max() < 3e-9
+    floor = run(np.array([-87.0 * math.log2(math.e), -200.0, -1e30]))
+    np.testing.assert_allclose(floor, math.exp(-87.0), rtol=3e-9)
+
+
+def test_exp_neg_power_of_two_is_exact():
+    import numba
+
+    @numba.njit
+    def pow2(n):
+        out = np.empty_like(n)
+        for k in range(n.size):
+            out[k] = kernels._pow2(n[k])
+        return out
+
+    n = np.arange(-126.0, 1.0)
+    np.testing.assert_array_equal(pow2(n), 2.0 ** n)
+    x = -np.linspace(0.0, 87.0, 100001)
+    assert np.max(np.abs(np.array([kernels.exp_neg(v) for v in x[::97]]) / np.exp(x[::97]) - 1.0)) < 1e-8
