@@ -145,8 +145,11 @@ def init_paths(radiance, alpha, albedo, normal, depth, slot, beta, pdf_prev, p_p
 
 @numba.njit(**_jit)
 def surface(P, NR, TG, ST, tri, bu, bv, pos, nrm, ng, tan, bit, st, rows, want_st=True):
-    """Interpolated attributes of hit ``rows[i]`` into row ``i`` of the outputs (see
-    ``integrator._surface_kernel``, whose arithmetic this is); ``st`` only when ``want_st``."""
+    """Interpolated attributes of hit ``rows[i]`` into row ``i`` of the outputs: position, shading
+    normal (the geometric one where the interpolated normal vanishes), geometric normal turned to
+    the shading normal's side, tangent (Gram–Schmidt against the normal; any perpendicular where it
+    vanishes), bitangent with the tangent's handedness sign, and ``st`` when ``want_st``. The
+    general path calls it with ``rows = arange``."""
     for i in range(rows.size):
         r = rows[i]
         k = tri[r]

@@ -132,75 +132,6 @@ def _uniform(key, pid, dim0, k):
 
 
 @numba.njit(**_jit)
-def _surface_kernel(P, NR, TG, ST, tri, bu, bv, pos, nrm, ng, tan, bit, st):
-    for i in range(tri.size):
-        k = tri[i]
-        b1 = np.float64(bu[i])
-        b2 = np.float64(bv[i])
-        b0 = 1.0 - b1 - b2
-        e1x = P[k, 1, 0] - P[k, 0, 0]
-        e1y = P[k, 1, 1] - P[k, 0, 1]
-        e1z = P[k, 1, 2] - P[k, 0, 2]
-        e2x = P[k, 2, 0] - P[k, 0, 0]
-        e2y = P[k, 2, 1] - P[k, 0, 1]
-        e2z = P[k, 2, 2] - P[k, 0, 2]
-        gx = e1y * e2z - e1z * e2y
-        gy = e1z * e2x - e1x * e2z
-        gz = e1x * e2y - e1y * e2x
-        gl = math.sqrt(gx * gx + gy * gy + gz * gz)
-        gl = 1.0 / gl if gl > 0 else 0.0
-        gx *= gl
-        gy *= gl
-        gz *= gl
-        nx = b0 * NR[k, 0, 0] + b1 * NR[k, 1, 0] + b2 * NR[k, 2, 0]
-        ny = b0 * NR[k, 0, 1] + b1 * NR[k, 1, 1] + b2 * NR[k, 2, 1]
-        nz = b0 * NR[k, 0, 2] + b1 * NR[k, 1, 2] + b2 * NR[k, 2, 2]
-        nl = math.sqrt(nx * nx + ny * ny + nz * nz)
-        if nl < 1e-12:
-            nx, ny, nz = gx, gy, gz
-        else:
-            nx /= nl
-            ny /= nl
-            nz /= nl
-        if gx * nx + gy * ny + gz * nz < 0.0:
-            gx, gy, gz = -gx, -gy, -gz
-        for c in range(3):
-            pos[i, c] = b0 * P[k, 0, c] + b1 * P[k, 1, c] + b2 * P[k, 2, c]
-        for c in range(2):
-            st[i, c] = b0 * ST[k, 0, c] + b1 * ST[k, 1, c] + b2 * ST[k, 2, c]
-        tx = b0 * TG[k, 0, 0] + b1 * TG[k, 1, 0] + b2 * TG[k, 2, 0]
-        ty = b0 * TG[k, 0, 1] + b1 * TG[k, 1, 1] + b2 * TG[k, 2, 1]
-        tz = b0 * TG[k, 0, 2] + b1 * TG[k, 1, 2] + b2 * TG[k, 2, 2]
-        d = tx * nx + ty * ny + tz * nz
-        tx -= d * nx
-        ty -= d * ny
-        tz -= d * nz
-        tl = math.sqrt(tx * tx + ty * ty + tz * tz)
-        if tl < 1e-9:   # any perpendicular
-            if abs(nx) < 0.9:
-                tx, ty, tz = 0.0, nz, -ny       # x cross n
-            else:
-                tx, ty, tz = -nz, 0.0, nx       # y cross n
-            tl = math.sqrt(tx * tx + ty * ty + tz * tz)
-        tx /= tl
-        ty /= tl
-        tz /= tl
-        sg = -1.0 if TG[k, 0, 3] < 0 else 1.0
-        nrm[i, 0] = nx
-        nrm[i, 1] = ny
-        nrm[i, 2] = nz
-        ng[i, 0] = gx
-        ng[i, 1] = gy
-        ng[i, 2] = gz
-        tan[i, 0] = tx
-        tan[i, 1] = ty
-        tan[i, 2] = tz
-        bit[i, 0] = sg * (ny * tz - nz * ty)
-        bit[i, 1] = sg * (nz * tx - nx * tz)
-        bit[i, 2] = sg * (nx * ty - ny * tx)
-
-
-@numba.njit(**_jit)
 def _fill_frames(F0, frame_rows, F, n, t, b, ng):
     """Per-hit field array from a canonical-frame one: copy, then rotate every frame into the hit's
     (t, b, n) and put the geometric normal in the face rows."""
@@ -530,8 +461,8 @@ class Integrator:
         m = tri.size
         g = {k: np.empty((m, 3), np.float64) for k in ("position", "normal", "ng", "tangent", "bitangent")}
         g["st"] = np.empty((m, 2), np.float64)
-        _surface_kernel(self._P, self._N, self._T, self._ST, tri, u, v, g["position"], g["normal"], g["ng"],
-                        g["tangent"], g["bitangent"], g["st"])
+        _wf.surface(self._P, self._N, self._T, self._ST, tri, u, v, g["position"], g["normal"], g["ng"],
+                    g["tangent"], g["bitangent"], g["st"], np.arange(m, dtype=np.int64), True)
         g["material"] = self._mat[tri]
         return g
 
