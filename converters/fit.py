@@ -752,6 +752,23 @@ def _mu_tab(fn, n):
     return np.ascontiguousarray(fn(np.broadcast_to(mf._MU, (n, mf._MU.size))))
 
 
+def _mx_albedos(node_mu, n, coat_rough, coat_ior, rough, eta, metal_fresnel):
+    """The albedo terms OpenPBR and Standard Surface share on the batch grid's view cosines
+    ``node_mu``: coat and specular dielectric albedos and the white GGX albedo per node, the white
+    albedo table over μ, the Kulla–Conty denominator and the multiple-scattering Fresnel."""
+    K = node_mu.size
+    at = lambda fn: np.ascontiguousarray(fn(np.broadcast_to(node_mu, (n, K))))  # noqa: E731
+    ec_o = at(lambda mu: mf.diel_albedo(mu, coat_rough[:, None], coat_ior[:, None]))
+    es_o = at(lambda mu: mf.diel_albedo(mu, rough[:, None], eta[:, None]))
+    eo = at(lambda mu: mf.ggx_albedo_white(mu, rough[:, None]))
+    ew = _mu_tab(lambda mu: mf.ggx_albedo_white(mu, rough[:, None]), n)
+    eavg = mf.ggx_albedo_avg(rough)
+    favg = mf.fresnel_avg(metal_fresnel, n)
+    fms = favg * favg * eavg[:, None] / (1.0 - favg * (1.0 - eavg[:, None]))
+    kc_den = np.pi * np.maximum(1.0 - eavg, 1e-6)
+    return ec_o, es_o, eo, ew, kc_den, fms
+
+
 def _eval_targets_batch(mat, G, n, exact):
     """(n, M, 3) values of target params ``mat`` on the batch grid ``G``."""
     out = np.empty((n, G.M, 3))
@@ -771,15 +788,8 @@ def _eval_targets_batch(mat, G, n, exact):
 
         q, m = _od(mat)
         q = _rows(q, n)
-        at = lambda fn: np.ascontiguousarray(fn(np.broadcast_to(node_mu, (n, K))))  # noqa: E731
-        ec_o = at(lambda mu: mf.diel_albedo(mu, q["coat_roughness"][:, None], q["coat_ior"][:, None]))
-        es_o = at(lambda mu: mf.diel_albedo(mu, q["r_spec"][:, None], q["eta"][:, None]))
-        eo = at(lambda mu: mf.ggx_albedo_white(mu, q["r_spec"][:, None]))
-        ew = _mu_tab(lambda mu: mf.ggx_albedo_white(mu, q["r_spec"][:, None]), n)
-        eavg = mf.ggx_albedo_avg(q["r_spec"])
-        favg = mf.fresnel_avg(_omf(q), n)
-        fms = favg * favg * eavg[:, None] / (1.0 - favg * (1.0 - eavg[:, None]))
-        kc_den = np.pi * np.maximum(1.0 - eavg, 1e-6)
+        ec_o, es_o, eo, ew, kc_den, fms = _mx_albedos(node_mu, n, q["coat_roughness"], q["coat_ior"],
+                                                      q["r_spec"], q["eta"], _omf(q))
         f0m = q["base_weight"][:, None] * q["base_color"]
         mb = 1.0 / 7.0
         fsb = f0m + (1.0 - f0m) * (1.0 - mb) ** 5
@@ -801,15 +811,8 @@ def _eval_targets_batch(mat, G, n, exact):
 
         q, m = _sd(mat)
         q = _rows(q, n)
-        at = lambda fn: np.ascontiguousarray(fn(np.broadcast_to(node_mu, (n, K))))  # noqa: E731
-        ec_o = at(lambda mu: mf.diel_albedo(mu, q["coat_roughness"][:, None], q["coat_IOR"][:, None]))
-        es_o = at(lambda mu: mf.diel_albedo(mu, q["r_main"][:, None], q["eta"][:, None]))
-        eo = at(lambda mu: mf.ggx_albedo_white(mu, q["r_main"][:, None]))
-        ew = _mu_tab(lambda mu: mf.ggx_albedo_white(mu, q["r_main"][:, None]), n)
-        eavg = mf.ggx_albedo_avg(q["r_main"])
-        favg = mf.fresnel_avg(_smf(q), n)
-        fms = favg * favg * eavg[:, None] / (1.0 - favg * (1.0 - eavg[:, None]))
-        kc_den = np.pi * np.maximum(1.0 - eavg, 1e-6)
+        ec_o, es_o, eo, ew, kc_den, fms = _mx_albedos(node_mu, n, q["coat_roughness"], q["coat_IOR"],
+                                                      q["r_main"], q["eta"], _smf(q))
         c = lambda a: np.ascontiguousarray(a, dtype=np.float64)  # noqa: E731
         _nb_standard_surface(G.k, G.mo, G.mi, G.hz, G.coh, G.t2o, G.t2i, G.sdot, G.imu, G.fmu,
                              q["coat"], q["a_coat"], q["coat_IOR"], q["a_main"], q["eta"], q["metalness"],
@@ -1653,7 +1656,7 @@ def _copy_fields(src):
     return np.clip(color, 0, 1), rough, metal, coat_w, coat_r, st
 
 
-def smits_to_single_layer(src, lobes=None):
+def smits_to_single_layer(src, lobes=None, openpbr=None):
     """One Smits layer (a one-layer :class:`usdsmits.Stack`, N points) with the reflected look of
     the collapsed source, fitted in the Smits lobe space itself, and the dropped features.
 
@@ -1685,6 +1688,8 @@ def smits_to_single_layer(src, lobes=None):
     split is then the only approximation).
     Points with transmitted light go through :func:`smits_to_openpbr` and :func:`openpbr_to_smits`
     (one layer with transmission); anisotropy and tilted normals are dropped as in the other fits.
+    ``lobes``: the float64 collapse of ``src`` (:func:`collapsed`); ``openpbr``: its OpenPBR fit,
+    when the caller has both already (a bake fits every target from one collapse).
     """
     from usdsmits.model.layering import _expand, merge_lobes
 
@@ -1783,8 +1788,8 @@ def smits_to_single_layer(src, lobes=None):
     if np.any(through):
         # transmitted light: the one-layer network made from the OpenPBR fit (it has transmission)
         sel = np.flatnonzero(through)
-        sub = _subset_stack(src, sel, P)
-        t_stack, t_drop = openpbr_to_smits(smits_to_openpbr(sub)[0])
+        opbr = smits_to_openpbr(_subset_stack(src, sel, P))[0] if openpbr is None else _subset_openpbr(openpbr, sel)
+        t_stack, t_drop = openpbr_to_smits(opbr)
         out = _splice_layer(out, t_stack, sel, P)
         for name in t_drop:
             dropped.flag(name, through)
@@ -1812,6 +1817,14 @@ def _subset_stack(src, sel, P):
     op = np.asarray(st.opacity, np.float64)
     op = op if op.ndim == 0 else np.broadcast_to(op, (P,))[sel]
     return Stack(layers, emissive_color=em, opacity=op)
+
+
+def _subset_openpbr(params, sel):
+    """The points ``sel`` of OpenPBR ``params``."""
+    from .openpbr import _SPEC
+
+    q, n = mf.prepare_fields("OpenPBRParams", params, _SPEC)
+    return params if n == 1 else OpenPBRParams(**{k: v[sel] for k, v in q.items()})
 
 
 def _splice_layer(base, part, sel, P):

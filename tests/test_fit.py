@@ -375,6 +375,10 @@ def test_single_layer_fit_keeps_transmission_through_openpbr():
     assert t[0] > 0.3 and t[1] == 0.0
     e = F.conversion_errors_batch(src, back, render=False)
     assert e["bsdf_rel_l1"][1] < 2e-3 and e["albedo_rmse"][0] < 0.1, e
+    # a caller's own OpenPBR fit of the source (a bake has it) gives the same layer
+    again, _ = F.smits_to_single_layer(src, openpbr=F.smits_to_openpbr(src)[0])
+    for k, v in again.layers[0].params.broadcast(2).items():
+        assert np.array_equal(np.asarray(v), np.asarray(back.layers[0].params.broadcast(2)[k])), k
 
 
 def test_single_layer_fit_survives_texture_filtering():

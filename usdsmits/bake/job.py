@@ -667,11 +667,12 @@ class _TextureWriter:
     (deterministic) path at once, and :meth:`finish` waits for every image and raises the first
     error; the layer that references them is committed only after that."""
 
-    def __init__(self, folder, raster, tx, pool=None):
+    def __init__(self, folder, raster, tx, pool=None, workers=1):
         self.folder = folder
         self.raster = raster
         self.tx = tx
         self.pool = pool
+        self.max_pending = 2 * max(1, int(workers)) + 2      # images in flight (bounded memory)
         self.pending: dict[str, object] = {}
         self.written: list[str] = []
 
@@ -706,7 +707,7 @@ class _TextureWriter:
                 continue
             if path in self.pending:            # the same image again: after the first one
                 self.pending.pop(path).result()
-            while len(self.pending) >= 2 * self.pool._max_workers + 2:   # bounded memory
+            while len(self.pending) >= self.max_pending:
                 self.pending.pop(next(iter(self.pending))).result()
             self.pending[path] = self.pool.submit(self._write_tile, t, part, path, png, ext, key)
         if self.tx:
@@ -804,7 +805,7 @@ def _assemble(job: _Job, n) -> BakeReport:
     out = job.output
     s = job.settings
     # texture images are dilated and written on worker threads while the networks are authored
-    pool = ThreadPoolExecutor(max(1, int(job.threads)))
+    pool = ThreadPoolExecutor(job.threads)
     writers: list[_TextureWriter] = []
     layer = new_layer(out, default_prim=job.name, up_axis=job.up_axis, meters_per_unit=job.mpu)
     written, constants = [], {}
@@ -822,7 +823,7 @@ def _assemble(job: _Job, n) -> BakeReport:
             mname = job.mesh_names[j]
             mpath = f"{root_path}/StandinLooks/{mname}"
             mat_paths.append(mpath)
-            writer = _TextureWriter(job.texdir, job.rasters[j], s.tx, pool)
+            writer = _TextureWriter(job.texdir, job.rasters[j], s.tx, pool, job.threads)
             writers.append(writer)
             count = job.counts[j]
             lighting = arrays.get("lighting")

@@ -321,7 +321,7 @@ def material_products(sources, material_index, st, position, width, height, supe
             lobes = fit.collapsed(stack)
             prev, _ = fit.smits_to_preview(stack, exact=False, lobes=lobes)
             opbr, _ = fit.smits_to_openpbr(stack, lobes=lobes)
-            smits, _ = fit.smits_to_single_layer(stack, lobes=lobes)
+            smits, _ = fit.smits_to_single_layer(stack, lobes=lobes, openpbr=opbr)
             part: dict[str, np.ndarray] = {}
             sparts: dict[str, str] = {}
             _fields(prev, m, "preview", part, sparts)
