@@ -1458,6 +1458,42 @@ _I_GG = np.sum(_GLW * _G * _GLMU ** 2)   # ∫ g(μ) μ² dμ
 _I_G1 = np.sum(_GLW * _GLMU ** 2)
 
 
+def _coat_pair_moments(coat_t, cw, gc, coat_ior):
+    """(T(1), A, B) per point for a coat that passes T(μ) = 1 − cw·E_c(μ) of the light below:
+    T at normal incidence and the moments A = ∫2μ(1 − (1−μ)⁵)T dμ, B = ∫2μ(1−μ)⁵T dμ that give the
+    cosine-weighted mean of a Schlick pair seen through the coat, F0·A + F90·B."""
+    P = coat_t.shape[0]
+    e1 = mf.diel_albedo_nodes(np.ones(1), np.broadcast_to(np.clip(gc, 0, 1), (P,)), np.broadcast_to(coat_ior, (P,)))
+    t1 = 1 - np.broadcast_to(cw, (P,)) * e1[:, 0]
+    A = 2 * (coat_t * (_GLMU * _G)) @ _GLW
+    B = 2 * (coat_t * (_GLMU * (1 - _G))) @ _GLW
+    return t1, A, B
+
+
+def _through_coat(f0, f90, mom):
+    """The Schlick pair (F0', F90') of a base pair (F0, F90) seen through a coat: F0' = F0·T(1) and
+    the same cosine-weighted mean, F0'(1 − 1/21) + F90'/21 = F0·A + F90·B (see
+    :func:`_coat_pair_moments`). A coat reflects most at grazing, so it takes more of the base's
+    grazing reflection than of its normal one; a constant factor (its mean transmission) would
+    leave a coated base too bright at grazing."""
+    t1, A, B = mom
+    mean = f0 * A[:, None] + f90 * B[:, None]
+    f0p = f0 * t1[:, None]
+    f90p = 21.0 * mean - 20.0 * f0p
+    # a base the coat darkens at grazing below what F90 = 0 gives: keep the mean, F90' = 0
+    neg = f90p < 0
+    return np.where(neg, mean * (21.0 / 20.0), f0p), np.where(neg, 0.0, f90p)
+
+
+def _under_coat(f0p, f90p, mom):
+    """Inverse of :func:`_through_coat` (F90 ≥ 0)."""
+    t1, A, B = mom
+    f0 = f0p / np.maximum(t1, 1e-6)[:, None]
+    mean = f0p * (20.0 / 21.0) + f90p / 21.0
+    f90 = np.maximum((mean - f0 * A[:, None]) / np.maximum(B, 1e-9)[:, None], 0.0)
+    return f0, f90
+
+
 def _diffuse_coeffs(tmu):
     """Linear map (a⊥, a∥) of the Smits diffuse (C⊥, C∥) to a target diffuse whose shape is
     t(μo)·μi/π (t per point on the GL μo nodes), by L2 projection: (P,), (P,)."""
@@ -1525,9 +1561,7 @@ def _mx_fit(src, model_name, lobes=None):
     # the coat takes 1 − cw·E_c(μo) from everything below: undo its average on the base colors
     Ec = mf.diel_albedo_nodes(_GLMU, np.broadcast_to(np.clip(gc, 0, 1), (P,)), coat_ior)
     coat_t = 1 - cw[:, None] * Ec  # (P, nmu)
-    coat_avg = 2 * (coat_t * _GLMU) @ _GLW
-    f0 = f0 / coat_avg[:, None]
-    f90 = f90 / coat_avg[:, None]
+    f0, f90 = _under_coat(f0, f90, _coat_pair_moments(coat_t, cw, gc, coat_ior))
     # highlight: metal share m with base F0 = C⊥/C∥ and weight from C∥; dielectric share with ior
     hl_ratio = f0 / np.maximum(f90, 1e-9)
     sw_lum = _lum(f90)
@@ -1598,6 +1632,12 @@ def smits_to_openpbr(src, masks=False, lobes=None):
     target_eta = np.maximum(np.broadcast_to(q["eta"], (P,)), 1.0001)
     s_ior = np.array(target_eta, dtype=np.float64)
     s_ior[on] = _invert_monotone(rel, target_eta[on], np.maximum(c, 1.0001), 6.0)
+    # a full coat sees only max(s/c, c/s): s = c/η below the coat's IOR gives the same surface;
+    # take whichever of the two lies nearer the usual 1.5
+    full = cwo >= 1 - 1e-9
+    low = c / target_eta[on]
+    pick = full & (low >= 1.0001) & (np.abs(low - 1.5) < np.abs(s_ior[on] - 1.5))
+    s_ior[on] = np.where(pick, low, s_ior[on])
     metal = q["m"] >= 0.5
     out = OpenPBRParams(
         base_weight=1.0, base_color=np.clip(q["base_color"], 0, 1), base_metalness=q["m"],
@@ -1969,16 +2009,19 @@ def _smits_layer(family, g, f0, f90, diffuse_target, tmu_fn, coat=None):
     # a Smits layer has C⊥ = color·C∥ with color ≤ 1, so F90 ≥ F0; a target darker at grazing than
     # at normal incidence (an OpenPBR metal whose F82 tint drops below F0) gets the flat pair with
     # the same cosine-weighted mean, F0 + (F90 − F0)/21
-    lo = f90 < f0
+    # (a metal whose highlight keeps the 120° cone keeps the drop instead: C∥ = fresnel_grazing_scale
+    # below C⊥ = color, see below)
+    T_ = load_tables()
+    nc_ = len(T_["cones"])
+    g_top = float(np.max(T_[f"merge_{family}"][np.arange(nc_), np.arange(nc_), -1, 0]))
+    metal0 = _lum(f0 / np.maximum(f90, 1e-9)) > 0.25
+    lo = (f90 < f0) & ~(metal0 & (g <= g_top))[:, None]
     if np.any(lo):
         flat = f0 + (f90 - f0) * _ET
         f0, f90 = np.where(lo, flat, f0), np.where(lo, flat, f90)
     # dielectrics rougher than a 120° Smits cone fits come back at that cone's roughness: keep the
     # highlight's energy (metals go through _lambert_split below)
     ratio0 = f0 / np.maximum(f90, 1e-9)
-    T_ = load_tables()
-    nc_ = len(T_["cones"])
-    g_top = float(np.max(T_[f"merge_{family}"][np.arange(nc_), np.arange(nc_), -1, 0]))
     diel_hi = (_lum(ratio0) <= 0.25) & (g > g_top)
     e = np.where(diel_hi, _energy_ratio(g, np.minimum(g, g_top)), 1.0)
     f0, f90 = f0 * e[:, None], f90 * e[:, None]
@@ -2002,9 +2045,16 @@ def _smits_layer(family, g, f0, f90, diffuse_target, tmu_fn, coat=None):
     # Fresnel: C⊥s/C∥s from the ratio, tint carries the color of F90
     ratio = f0 / np.maximum(f90, 1e-9)
     metal = _lum(ratio) > 0.25
-    tint = np.clip(f90, 0, None)
+    # a metal darker at grazing than at normal incidence (ratio > 1 in some channel): C⊥ = tint·color,
+    # C∥ = tint·fresnel_grazing_scale with the scale = 1 / max ratio, so that color ≤ 1
+    # (F90 floored at 10⁻³·F0 so that F90 → 0 has a limit)
+    f90m = np.maximum(f90, 1e-3 * f0)
+    ratio_m = f0 / np.maximum(f90m, 1e-12)
+    fgs_lo = np.where(metal, np.clip(1.0 / np.maximum(ratio_m.max(1), 1e-12), 0.0, 1.0), 1.0)
+    ratio = np.where(metal[:, None] & (fgs_lo < 1)[:, None], ratio_m, ratio)
+    tint = np.clip(np.where(metal[:, None], f90m, f90), 0, None) / fgs_lo[:, None]
     fns = np.clip(_lum(ratio), 0, None) / K.DIELECTRIC_REFLECTANCE
-    color_metal = np.clip(ratio, 0, 1)
+    color_metal = np.clip(ratio * fgs_lo[:, None], 0, 1)
     share_s = np.where(use_refl, 0.0, 1.0)
     lobe_w = (1 - r) * np.where(use_refl, w, 1 - w)
     scale = 1.0 / np.maximum(lobe_w * kb, 1e-9)
@@ -2020,7 +2070,6 @@ def _smits_layer(family, g, f0, f90, diffuse_target, tmu_fn, coat=None):
         refl_size = np.where(on, ccone / K.reflection_cone_degrees(rho), refl_size)
         # coat lobe colors: C⊥ = wR·rs·rt·C⊥s, C∥ = wR·rs·rt·fgs; the ratio is shared with the base
         cr_scale = cw / np.maximum((1 - r) * w * kc, 1e-9)
-        base_ratio = np.where(metal, 1.0, np.clip(_lum(ratio), 1e-6, None))
         refl_scale = np.where(on, cr_scale, refl_scale)
         refl_tint = np.where(on[:, None], np.ones((P, 3)), refl_tint)
         # a metal layer shares its metal ratio (color) with the coat lobe, so the coat cannot keep
@@ -2028,10 +2077,8 @@ def _smits_layer(family, g, f0, f90, diffuse_target, tmu_fn, coat=None):
         # F0c + (1 − F0c)/21 instead (the tint divides the layer's own Schlick mean back out)
         cf0 = np.full(P, 0.04) if cratio is None else np.broadcast_to(np.asarray(cratio, np.float64), (P,))
         mean_c = cf0 + (1 - cf0) * _ET
-        fgs0 = np.broadcast_to(np.asarray(1.0), (P,))
-        metal_mean = np.clip(ratio, 0, 1) * (1 - _ET) + fgs0[:, None] * _ET
+        metal_mean = color_metal * (1 - _ET) + fgs_lo[:, None] * _ET
         refl_tint = np.where((on & metal)[:, None], mean_c[:, None] / np.maximum(metal_mean, 1e-6), refl_tint)
-        del base_ratio
     # diffuse: Smits (C⊥d, C∥d) = ds·color·((1−r)(1−C⊥d)², r); the forward map returns a⊥C⊥ + a∥C∥ (/ norm)
     c_perp_d = np.where(metal, 1.0, np.clip(K.DIELECTRIC_REFLECTANCE * fns, 0, 1))
     color = np.where(metal[:, None], color_metal, np.clip(diffuse_target, 0, None))
@@ -2044,10 +2091,10 @@ def _smits_layer(family, g, f0, f90, diffuse_target, tmu_fn, coat=None):
     # metals rougher than a 120° Smits cone fits: the highlight at 120° plus the layer's Lambertian
     # r part, which the forward fit merges back into the target lobe (see _lambert_merge)
     lam = _lambert_split(family, g, f0, f90, metal)
-    fgs = 1.0
+    fgs = fgs_lo
     if lam is not None:
         on, rho_l, tint_l, ds_l, fgs_l = lam
-        fgs = np.where(on, fgs_l, 1.0)
+        fgs = np.where(on, fgs_l, fgs_lo)
         color = np.where(on[:, None], rho_l, color)
         tint = np.where(on[:, None], tint_l * kb[:, None], tint)
         refl_tint = np.where(on[:, None], tint, refl_tint)
@@ -2106,6 +2153,55 @@ def preview_to_smits(params, exact=True):
     return stack, sorted(dropped)
 
 
+#: Presence of the coat-highlight layer of :func:`_coat_pair` (the base's lobes are scaled by
+#: 1/(1 − α), the coat's by 1/α, so ``over`` returns both exactly).
+COAT_PAIR_ALPHA = 0.5
+
+
+def _coat_pair(family, base, coat):
+    """A coated OpenPBR / Standard Surface material as two Smits layers: ``[base, top]`` with the
+    top ``over`` at presence α, so that the collapse is (1 − α)·base + α·top lobe by lobe.
+
+    A Smits layer's two highlights share one Fresnel ratio C⊥/C∥, but a coat's reflection has the
+    coat's dielectric Fresnel curve while the base highlight has the base's (a dielectric under a
+    coat of about the same IOR reflects almost nothing at normal incidence; a metal reflects its
+    color). The base layer (highlight in the specular slot, see :func:`_smits_layer`) loses its
+    coat lobe; the top layer holds only that lobe, in its reflection slot, with the coat's ratio
+    (metallic as the base so the stack's metallic share and transmission read the same, its
+    color the coat's F0 so that C⊥ = F0 either way, no diffuse, no transmitted lobes). Scales are
+    divided by the presences so nothing else changes; the forward fit then finds the coat lobe
+    (sharp, white) with its own Fresnel curve.
+    """
+    gc, cw, cratio = coat
+    P = base.n_points
+    a = COAT_PAIR_ALPHA
+    b = base.broadcast(P)
+    on = np.broadcast_to(np.asarray(cw, np.float64), (P,)) > 0
+    cf0 = np.full(P, 0.04) if cratio is None else np.broadcast_to(np.asarray(cratio, np.float64), (P,))
+    cf0 = np.clip(cf0, 1e-4, 0.9)
+    # the top's roughness puts its sharp lobe in the reflection slot (w ≥ ½) and its size cheat
+    # gives the coat's cone
+    rho = np.full(P, 0.15)
+    r = rho * rho
+    w = K.reflection_weight(rho)
+    ccone = cone_for_roughness(family, np.broadcast_to(np.asarray(gc, np.float64), (P,)))
+    _, kc = single_lookup(family, ccone)
+    scale = np.where(on, np.broadcast_to(cw, (P,)) / np.maximum((1 - r) * w * kc, 1e-9), 0.0) / a
+    top = SmitsParams(
+        color=np.repeat(cf0[:, None], 3, axis=1), roughness=rho, metallic=b["metallic"],
+        diffuse_scale=0.0, specular_scale=0.0, reflection_scale=scale, reflection_tint=(1.0, 1.0, 1.0),
+        reflection_size=ccone / K.reflection_cone_degrees(rho), fresnel_normal_scale=cf0 / K.DIELECTRIC_REFLECTANCE,
+        fresnel_grazing_scale=1.0, transmission=b["transmission"], transmission_color=b["transmission_color"],
+        thin=b["thin"], diffuse_transmission_scale=0.0, specular_transmission_scale=0.0, refraction_scale=0.0)
+    k = 1.0 / (1 - a)
+    base = base.replace(
+        diffuse_scale=b["diffuse_scale"] * k, specular_scale=b["specular_scale"] * k,
+        reflection_scale=np.where(on, 0.0, b["reflection_scale"] * k),
+        diffuse_transmission_scale=b["diffuse_transmission_scale"] * k,
+        specular_transmission_scale=b["specular_transmission_scale"] * k, refraction_scale=b["refraction_scale"] * k)
+    return [Layer(base), Layer(top, presence=a, mode="over")]
+
+
 def _mx_to_smits(q, family, tmu_fn, coat, dropped, emission, opacity, transmission=None):
     layer, metal = _smits_layer(family, q["g"], q["f0"], q["f90"], q["diffuse"], tmu_fn, coat)
     if transmission is not None:
@@ -2113,7 +2209,10 @@ def _mx_to_smits(q, family, tmu_fn, coat, dropped, emission, opacity, transmissi
         t = np.where(metal, 0.0, np.clip(t, 0, 1))
         ds = layer.diffuse_scale / np.maximum(1 - t, 1e-3)
         layer = layer.replace(transmission=t, transmission_color=tcol, thin=thin, diffuse_scale=np.where(t < 0.999, ds, 0))
-    stack = Stack([Layer(layer)], emissive_color=emission, opacity=opacity)
+    layers = [Layer(layer)]
+    if coat is not None and np.any(np.asarray(coat[1]) > 0):
+        layers = _coat_pair(family, layer, coat)
+    stack = Stack(layers, emissive_color=emission, opacity=opacity)
     return stack, sorted(dropped)
 
 
@@ -2131,7 +2230,6 @@ def openpbr_to_smits(params):
     # the coat's average transmission, as the forward fit divides it out
     Ec = mf.diel_albedo_nodes(_GLMU, np.broadcast_to(qd["coat_roughness"], (P,)), qd["coat_ior"])
     coat_t = 1 - cw[:, None] * Ec
-    coat_avg = 2 * (coat_t * _GLMU) @ _GLW
     f0_d = mf.ior_to_f0(qd["eta"])
     is_metal = metal >= 0.5
     sw = qd["specular_weight"]
@@ -2143,8 +2241,7 @@ def openpbr_to_smits(params):
     f90 = np.where(is_metal[:, None], f90_m, qd["specular_color"])
     msk = np.where(is_metal[:, None], _ms_scale(f0, f90, qd["r_spec"], forward=False), 1.0)
     f0, f90 = f0 * msk, f90 * msk
-    f0 = f0 * coat_avg[:, None]
-    f90 = f90 * coat_avg[:, None]
+    f0, f90 = _through_coat(f0, f90, _coat_pair_moments(coat_t, cw, qd["coat_roughness"], qd["coat_ior"]))
     rough = qd["r_spec"]
     E = mf.diel_albedo_nodes(_GLMU, np.broadcast_to(rough, (P,)), np.where(is_metal, 1.5, qd["eta"]))
     tm = (1 - E) * coat_t
@@ -2182,7 +2279,6 @@ def standard_surface_to_smits(params):
     cw = qd["coat"]
     Ec = mf.diel_albedo_nodes(_GLMU, np.broadcast_to(qd["coat_roughness"], (P,)), qd["coat_IOR"])
     coat_t = 1 - cw[:, None] * Ec
-    coat_avg = 2 * (coat_t * _GLMU) @ _GLW
     is_metal = metal >= 0.5
     f0_d = mf.ior_to_f0(qd["eta"])
     sw = qd["specular"]
@@ -2190,8 +2286,7 @@ def standard_surface_to_smits(params):
     f90 = np.where(is_metal[:, None], sw[:, None] * qd["specular_color"], sw[:, None] * qd["specular_color"])
     msk = np.where(is_metal[:, None], _ms_scale(f0, f90, qd["r_main"], forward=False), 1.0)
     f0, f90 = f0 * msk, f90 * msk
-    f0 = f0 * coat_avg[:, None]
-    f90 = f90 * coat_avg[:, None]
+    f0, f90 = _through_coat(f0, f90, _coat_pair_moments(coat_t, cw, qd["coat_roughness"], qd["coat_IOR"]))
     rough = qd["r_main"]
     E = mf.diel_albedo_nodes(_GLMU, np.broadcast_to(rough, (P,)), qd["eta"])
     tm = (1 - sw[:, None] * E) * coat_t
