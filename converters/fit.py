@@ -1304,8 +1304,9 @@ def _merge_group(lobes, family, P):
     return g, cur["cperp"] * k[:, None], cur["cpar"] * k[:, None], res, cur["energy"]
 
 
-def _assign(desc, family):
-    """Split the highlights into (coat group, base group) per the module notes."""
+def _assign(desc, family, metal=None):
+    """Split the highlights into (coat group, base group) per the module notes; ``metal`` (P,) bool:
+    points whose layers are metals (presence-weighted metallic ≥ ½), None: unknown."""
     P = desc["P"]
     H = desc["H"]
     if len(H) < 2:
@@ -1322,6 +1323,16 @@ def _assign(desc, family):
         # highlight whose fitted F90 (gain·C∥) is far below 1 goes to the clearcoat
         _, k_s = single_lookup(family, sharp["cone"])
         split = split | (_lum(k_s[:, None] * sharp["cpar"]) < 0.5 * np.maximum(_lum(sharp["cpar"]), 1e-9))
+    # the merge tables measure the cost of merging lobe shapes; two highlights with different Fresnel
+    # curves cannot share one target lobe whatever their cones: a sharp dielectric-like lobe goes to
+    # the coat over a colored metal highlight, or over a base reflecting under a quarter of its
+    # C⊥/C∥ at normal incidence (a dielectric under a coat of about its own IOR)
+    r_s = _lum(sharp["cperp"]) / np.maximum(_lum(sharp["cpar"]), 1e-12)
+    r_b = _lum(sum(h["cperp"] for h in rest)) / np.maximum(_lum(sum(h["cpar"] for h in rest)), 1e-12)
+    over_metal = ~_achromatic(sum(h["cperp"] for h in rest)) & (r_b >= 0.25)
+    if metal is not None:
+        over_metal = over_metal & np.broadcast_to(metal, (P,))
+    split = split | ((r_s <= 0.25) & (over_metal | (r_b < 0.25 * r_s)))
     # (per point: a slot without energy at this point is no second highlight)
     ok = (_achromatic(sharp["cperp"]) & _achromatic(sharp["cpar"]) & split
           & (sharp["energy"] > 0.02 * tot) & (tot - sharp["energy"] > 1e-3 * tot))
@@ -1332,10 +1343,10 @@ def _where_lobe(mask, a, b):
     return (np.where(mask, a[0], b[0]), np.where(mask[:, None], a[1], b[1]), np.where(mask[:, None], a[2], b[2]))
 
 
-def _highlights(desc, family):
+def _highlights(desc, family, metal=None):
     """Per point: base lobe (g, F0, F90), coat lobe (g, F0, F90, use), merge residual."""
     P = desc["P"]
-    sharp, rest, use = _assign(desc, family)
+    sharp, rest, use = _assign(desc, family, metal)
     gA, pA, qA, rA, _ = _merge_group(desc["H"], family, P)
     if sharp is None or not np.any(use):
         z = np.zeros((P, 3))
@@ -1541,7 +1552,8 @@ def _mx_fit(src, model_name, lobes=None):
     P = desc["P"]
     sc = _stack_scalars(src, P)
     dropped = _Dropped()
-    (g, f0, f90), (gc, cf0, cf90), use_coat, res = _highlights(desc, "mx")
+    metal_hint = None if sc["metallic"] is None else np.asarray(sc["metallic"]) >= 0.5
+    (g, f0, f90), (gc, cf0, cf90), use_coat, res = _highlights(desc, "mx", metal_hint)
     m = _metal_share(desc, sc, f0, f90)
     Dp, Dq = desc["D"]
     # a metal target has no diffuse: a metal-like highlight takes the Smits Lambertian part along

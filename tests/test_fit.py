@@ -13,6 +13,9 @@ pytest.importorskip("scipy")
 from converters import fit as F  # noqa: E402
 from converters import precompute_fits as B  # noqa: E402
 from converters.openpbr import OpenPBRParams  # noqa: E402
+from converters.standard_surface import StandardSurfaceParams  # noqa: E402
+from converters import microfacet as mf  # noqa: E402
+from usdsmits.model import layout as LY  # noqa: E402
 from converters.preview_surface import PreviewSurfaceParams  # noqa: E402
 from usdsmits import Layer, SmitsError, SmitsParams, Stack  # noqa: E402
 
@@ -99,10 +102,51 @@ def test_preview_round_trip(params):
 @pytest.mark.parametrize("params", [
     OpenPBRParams(base_color=(0.6, 0.08, 0.05), specular_roughness=0.3),
     OpenPBRParams(base_color=(1.0, 0.77, 0.33), base_metalness=1.0, specular_roughness=0.3),
+    # coats (the coat's reflection keeps its own Fresnel curve, a second Smits layer): over a
+    # dielectric whose own reflection the coat's IOR nearly cancels, partial, of another IOR and
+    # nearly the base's cone, over metals
+    OpenPBRParams(base_color=(0.05, 0.1, 0.4), specular_roughness=0.45, coat_weight=1.0, coat_roughness=0.05,
+                  coat_darkening=0.0),
+    OpenPBRParams(base_color=(0.05, 0.1, 0.4), specular_roughness=0.45, coat_weight=0.5, coat_roughness=0.1,
+                  coat_darkening=0.0),
+    OpenPBRParams(base_color=(0.5, 0.5, 0.1), specular_roughness=0.2, coat_weight=1.0, coat_roughness=0.3,
+                  coat_ior=1.4, coat_darkening=0.0),
+    OpenPBRParams(base_color=(0.9, 0.6, 0.5), base_metalness=1.0, specular_roughness=0.4, coat_weight=1.0,
+                  coat_roughness=0.02, coat_darkening=0.0),
+    OpenPBRParams(base_color=(0.9, 0.6, 0.5), base_metalness=1.0, specular_roughness=0.4, coat_weight=0.6,
+                  coat_roughness=0.1, coat_darkening=0.0),
 ])
 def test_openpbr_round_trip(params):
     s, _ = F.openpbr_to_smits(params)
     back, _ = F.smits_to_openpbr(s)
+    assert F.conversion_errors(params, back)["sphere_rmse"] < 0.02
+    if float(np.asarray(params.coat_weight).ravel()[0]) > 0:
+        assert np.allclose(np.asarray(back.coat_weight).ravel(), np.asarray(params.coat_weight).ravel(), atol=0.02)
+        assert np.allclose(np.asarray(back.coat_ior).ravel(), np.asarray(params.coat_ior).ravel(), atol=0.03)
+
+
+def test_openpbr_coat_reads_as_its_own_smits_layer():
+    """OpenPBR car paint: the Smits side has the base layer and, over it at presence ½, a layer that
+    holds only the coat's reflection, whose C⊥/C∥ is the coat's F0 (not the base's, which the coat
+    of about the same IOR nearly cancels)."""
+    p = OpenPBRParams(base_color=(0.05, 0.1, 0.4), specular_roughness=0.45, coat_weight=1.0, coat_roughness=0.05)
+    s, _ = F.openpbr_to_smits(p)
+    assert len(s.layers) == 2 and s.layers[1].mode == "over" and s.layers[1].presence == F.COAT_PAIR_ALPHA
+    ls = s.collapse(dtype=np.float64)
+    refl = [ls.lobes[k] for k in LY.REFLECTION if k in ls.lobes]
+    assert len(refl) == 1
+    ratio = refl[0].cperp.ravel()[0] / refl[0].cpar.ravel()[0]
+    assert ratio == pytest.approx(float(mf.ior_to_f0(1.6)), rel=0.02)
+
+
+@pytest.mark.parametrize("params", [
+    StandardSurfaceParams(base_color=(0.05, 0.1, 0.4), specular_roughness=0.45, coat=1.0, coat_roughness=0.05),
+    StandardSurfaceParams(base_color=(0.9, 0.6, 0.5), metalness=1.0, specular_roughness=0.4, coat=1.0,
+                          coat_roughness=0.02),
+])
+def test_standard_surface_coated_round_trip(params):
+    s, _ = F.standard_surface_to_smits(params)
+    back, _ = F.smits_to_standard_surface(s)
     assert F.conversion_errors(params, back)["sphere_rmse"] < 0.02
 
 
