@@ -283,6 +283,50 @@ def test_dome_sampling_chi2():
     assert observed[~keep].sum() <= 3 * max(expected[~keep].sum(), 1.0) + 10
 
 
+def test_dome_kernels_follow_the_documented_formulas():
+    """A lat-long dome's ``sample`` / ``radiance`` / ``pdf`` run the integrator's numba kernels;
+    they are the module text's formulas (marginal row cdf by ``searchsorted``, the row's column
+    cdf, ``_dir_from_uv`` turned into the world, ``p(u, v) / (2 pi^2 sin theta)``, nearest
+    pixel), to rounding -- checked here against those formulas written with numpy."""
+    rng = np.random.default_rng(1)
+    h, w = 24, 40
+    tex = rng.gamma(0.5, size=(h, w, 3))
+    tex[:3] = 0.0                               # black rows and a black column: empty cdf steps
+    tex[:, 7] = 0.0
+    rot = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    dome = L.DomeLight(np.array([1.5, 1.0, 0.7]), tex, to_local=rot)
+    n = 50000
+    u = rng.random((n, 2))
+    u[:20] = np.repeat(dome._row_cdf[1:21, None], 2, axis=1)     # exactly on cdf entries
+    wi, rad, dist, pdf = dome.sample(np.zeros((n, 3)), u)
+    # the numpy formulas
+    y = np.clip(np.searchsorted(dome._row_cdf, u[:, 0], side="right") - 1, 0, h - 1)
+    c0, c1 = dome._row_cdf[y], dome._row_cdf[y + 1]
+    fy = np.clip((u[:, 0] - c0) / np.where(c1 > c0, c1 - c0, 1.0), 0.0, 1.0 - 1e-12)
+    cdf = dome._col_cdf[y]
+    x = np.clip(np.sum(cdf[:, 1:] <= u[:, 1:2], axis=1), 0, w - 1)
+    a, b = cdf[np.arange(n), x], cdf[np.arange(n), x + 1]
+    fx = np.clip((u[:, 1] - a) / np.where(b > a, b - a, 1.0), 0.0, 1.0 - 1e-12)
+    d_local = dome._dir_from_uv((x + fx) / w, (y + fy) / h)
+    want_wi = dome._to_world(d_local)
+    sin_t = np.sqrt(np.maximum(0.0, 1 - d_local[:, 1] ** 2))
+    want_pdf = dome._f[y, x] * (w * h) / dome._total / (2 * math.pi ** 2 * np.maximum(sin_t, 1e-300))
+    np.testing.assert_allclose(wi, want_wi, atol=1e-13)
+    np.testing.assert_array_equal(rad, tex[y, x] * dome.emission)
+    np.testing.assert_allclose(pdf, want_pdf, rtol=1e-13)
+    assert np.all(np.isinf(dist))
+    # radiance and pdf of directions: the nearest pixel of _uv_from_dir
+    d = rng.normal(size=(n, 3))
+    uu, vv = dome._uv_from_dir(dome.local_direction(d))
+    px, py = dome._pixel(uu, vv)
+    got = dome.radiance(d)
+    same = np.all(got == tex[py, px] * dome.emission, axis=1)
+    assert same.mean() > 0.999                  # a pixel edge may round either way
+    sin_t = np.sqrt(np.maximum(0.0, 1 - dome.local_direction(d)[:, 1] ** 2))
+    want = dome._f[py, px] * (w * h) / dome._total / (2 * math.pi ** 2 * sin_t)
+    np.testing.assert_allclose(dome.pdf(np.zeros((n, 3)), d)[same], want[same], rtol=1e-12)
+
+
 def test_constant_dome_and_default():
     dd = L.default_dome()
     np.testing.assert_allclose(dd.radiance([[0, 1.0, 0]]), [[1.0, 1.0, 1.0]])

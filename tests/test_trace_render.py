@@ -221,7 +221,7 @@ def test_fast_path_matches_the_general_path(tmp_path, strategy):
                                       batch_paths=256)
             integ = Integrator(scene, lights, [shader] * (len(scene.materials) + 1), cam, settings)
             assert not integ.cutouts
-            integ.cutouts = general          # forces the general path
+            integ.path = "general" if general else "fast"
             out.append(integ.render().aovs)
         for k in out[0]:
             np.testing.assert_array_equal(out[0][k], out[1][k], err_msg=k)
@@ -238,7 +238,7 @@ def test_fast_path_with_two_materials_matches_the_general_path(tmp_path):
     for general in (False, True):
         settings = RenderSettings(width=10, height=8, spp=8, max_depth=3, batch_paths=128)
         integ = Integrator(scene, load_lights(stage), shaders, _look_down(4, 3.0), settings)
-        integ.cutouts = general
+        integ.path = "general" if general else "fast"
         out.append(integ.render().aovs)
     for k in out[0]:
         np.testing.assert_array_equal(out[0][k], out[1][k], err_msg=k)
@@ -415,3 +415,249 @@ def test_each_surface_gets_its_own_material(tmp_path):
     corner, center = albedo[0, 0], albedo[8, 8]
     assert corner[0] > 3 * corner[2], corner     # the plane is red
     assert center[2] > 3 * center[0], center     # the ball is blue
+
+
+# ----------------------------------------------------------------------------------------------
+# textured materials, cut-outs and lat-long domes on the kernel path
+
+PAINTED = os.path.join(ROOT, "examples", "materials", "painted_metal.usda")
+
+
+def _painted_graph(opacity=None, threshold=0.0):
+    """painted_metal's network; ``opacity``: "rust" connects the surface opacity to the rust mask."""
+    from usdsmits.usd.material import Connection, read_material, smits_materials
+
+    stage = Usd.Stage.Open(PAINTED)
+    graph = read_material(smits_materials(stage)[0])
+    if opacity == "rust":
+        node = graph.layers[1].presence.node
+        graph.surface["opacity"] = Connection(node.path, node.id, "r", node)
+    elif opacity is not None:
+        graph.surface["opacity"] = float(opacity)
+    graph.surface["opacity_threshold"] = float(threshold)
+    return graph
+
+
+def _ball_material(scene, shader, floor=None):
+    """``shader`` on the ball (triangles above the plane), ``floor`` (default gray) elsewhere."""
+    scene.materials = ["/Ball"]
+    above = scene.positions[:, :, 1].min(axis=1) > 1e-4
+    scene.material = np.where(above, 0, -1).astype(np.int32)
+    return [shader, floor or _shader(color=(0.5, 0.5, 0.5))]
+
+
+def _sky(h=16, w=32, seed=5):
+    from usdsmits.trace.lights import DomeLight
+    rng = np.random.default_rng(seed)
+    tex = 0.2 + rng.random((h, w, 3)) ** 4 * 3.0
+    tex[3, 20] = 60.0
+    rot = np.array([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])
+    return DomeLight(np.array([0.5, 0.6, 0.7]), tex, to_local=rot)
+
+
+def test_textured_materials_know_their_cutouts_and_emission():
+    """A textured network without a connected opacity has no cut-outs (the integrator need not
+    evaluate it for shadow rays); a connected or constant opacity below 1 does."""
+    sh = MaterialShader("p", graph=_painted_graph())
+    assert not sh.constant and not sh.has_cutout and not sh.has_emission and sh.presence is None
+    sh = MaterialShader("p", graph=_painted_graph(0.25))
+    assert sh.has_cutout and sh.presence == pytest.approx(0.25)
+    sh = MaterialShader("p", graph=_painted_graph(0.25, threshold=0.5))
+    assert sh.has_cutout and sh.presence == 0.0
+    sh = MaterialShader("p", graph=_painted_graph("rust"))
+    assert sh.has_cutout and sh.presence is None
+    g = dict(st=np.array([[0.1, 0.2], [0.6, 0.3], [0.9, 0.9]]), position=np.zeros((3, 3)),
+             normal=np.tile([0.0, 0.0, 1.0], (3, 1)), tangent=np.tile([1.0, 0.0, 0.0], (3, 1)),
+             bitangent=np.tile([0.0, 1.0, 0.0], (3, 1)), ng=np.tile([0.0, 0.0, 1.0], (3, 1)))
+    pres = sh.presence_at(g, None)
+    np.testing.assert_array_equal(pres, sh.shade(g, None).presence)     # the opacity evaluated alone
+    np.testing.assert_array_equal(sh.presence_at(g, np.array([2, 0])), pres[[2, 0]])
+
+
+_MATERIALS = {
+    "textured": lambda: MaterialShader("p", graph=_painted_graph()),
+    "textured opacity": lambda: MaterialShader("p", graph=_painted_graph("rust")),
+    "textured cutout": lambda: MaterialShader("p", graph=_painted_graph("rust", threshold=0.4)),
+    "constant presence": lambda: MaterialShader("c", stack=Stack([Layer(SmitsParams(color=(0.8, 0.3, 0.2),
+                                                                                    roughness=0.4))], opacity=0.35)),
+}
+
+
+@pytest.mark.parametrize("kind", sorted(_MATERIALS))
+def test_fast_path_with_textured_and_cutout_materials_matches_the_general_path(tmp_path, kind):
+    """Textured networks (evaluated and collapsed per hit), cut-outs (stochastic presence of
+    camera and bounce rays, transmittance of shadow rays) and a lat-long dome: the kernel path
+    and the general numpy path give the same image, whatever the batch partition and the number
+    of threads."""
+    from usdsmits.trace.lights import DistantLight
+
+    stage = _sphere_on_plane(tmp_path)
+    scene = load_usd_scene(stage)
+    shaders = _ball_material(scene, _MATERIALS[kind]())
+    lights = [_sky(), DistantLight([2.0, 1.8, 1.5], [0.4, 0.8, 0.3], angle_deg=12.0),
+              DistantLight([0.5, 0.5, 0.6], [-0.5, 0.7, 0.2])] + [lt for lt in load_lights(stage) if lt.is_area]
+    cam = Camera((0.3, 1.4, 3.0), [(1, 0, 0), (0, 0.92, -0.39), (0, 0.39, 0.92)], tan_half_x=0.5)
+    out = []
+    for path, threads, batch in (("fast", 1, 1 << 15), ("general", 1, 1 << 15), ("fast", 2, 96)):
+        settings = RenderSettings(width=12, height=10, spp=8, max_depth=4, rr_depth=2, batch_paths=batch,
+                                  threads=threads)
+        integ = Integrator(scene, lights, shaders, cam, settings)
+        assert integ.cutouts == (kind != "textured")
+        integ.path = path
+        out.append(integ.render().aovs)
+    for other in out[1:]:
+        for k in out[0]:
+            np.testing.assert_array_equal(out[0][k], other[k], err_msg=k)
+    assert out[0]["beauty"].max() > 0
+    if kind != "textured":
+        # the presence matters: the same render with the ball opaque differs
+        integ = Integrator(scene, lights, shaders, cam, RenderSettings(width=12, height=10, spp=8, max_depth=4,
+                                                                       rr_depth=2))
+        integ.cutouts = False
+        assert not np.array_equal(integ.render().aovs["beauty"], out[0]["beauty"])
+
+
+def _layers_stage(path, heights):
+    """Horizontal quads [-1, 1]² at ``heights`` (y), normals +Y, st over [0, 1]²."""
+    stage = Usd.Stage.CreateNew(str(path))
+    UsdGeom.SetStageUpAxis(stage, "Y")
+    for k, y in enumerate(heights):
+        mesh = UsdGeom.Mesh.Define(stage, f"/World/Q{k}")
+        mesh.CreatePointsAttr([(-1, y, -1), (1, y, -1), (1, y, 1), (-1, y, 1)])
+        mesh.CreateFaceVertexCountsAttr([4])
+        mesh.CreateFaceVertexIndicesAttr([0, 3, 2, 1])
+        UsdGeom.PrimvarsAPI(mesh).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray,
+                                                UsdGeom.Tokens.vertex).Set([(0, 0), (1, 0), (1, 1), (0, 1)])
+    return stage
+
+
+def test_shadow_rays_see_the_product_of_one_minus_presence(tmp_path):
+    """Shadow-ray transmittance: two sheets of presence 0.35 pass 0.65², an opaque one nothing,
+    a cut-out (threshold) sheet all or nothing by its opacity texture."""
+    stage = _layers_stage(tmp_path / "q.usda", [0.5, 1.0, 1.5])
+    scene = load_usd_scene(stage)
+    sheer = MaterialShader("c", stack=Stack([Layer(SmitsParams())], opacity=0.35))
+    opaque = _shader()
+    scene.materials = ["/Sheer"]
+    low = scene.positions[:, :, 1].max(axis=1) < 1.2          # the sheets at 0.5 and 1.0
+    scene.material = np.where(low, 0, -1).astype(np.int32)
+    m = 7
+    o = np.tile(np.float32([0.1, 0.0, 0.2]), (m, 1))
+    d = np.tile(np.float32([0.0, 1.0, 0.0]), (m, 1))
+    tmax = np.array([0.2, 0.7, 1.2, 1.7, 0.5, 1.2, 1e30])
+    o[4] = (0.1, 0.75, 0.2)              # between the two sheers: the upper one
+    o[5] = (3.0, 0.0, 0.0)               # beside the sheets
+    d[6] = (0.0, -1.0, 0.0)              # away from them
+    from usdsmits.trace.integrator import _Counters
+    integ = Integrator(scene, [default_dome()], [sheer, opaque], _look_down(4, 3.0), RenderSettings())
+    assert integ.cutouts
+    tr = integ._transmittance(o, d, tmax, _Counters())
+    np.testing.assert_allclose(tr, [1.0, 0.65, 0.65 ** 2, 0.0, 0.65, 1.0, 1.0], rtol=1e-12)
+    # all sheets opaque: the plain occlusion query
+    integ = Integrator(scene, [default_dome()], [opaque, opaque], _look_down(4, 3.0), RenderSettings())
+    assert not integ.cutouts
+    np.testing.assert_array_equal(integ._transmittance(o, d, tmax, _Counters()), [1, 0, 0, 0, 0, 1, 1])
+    # a textured cut-out: the rust mask above 0.4 blocks, below passes
+    rust = MaterialShader("p", graph=_painted_graph("rust", threshold=0.4))
+    integ = Integrator(scene, [default_dome()], [rust, opaque], _look_down(4, 3.0), RenderSettings())
+    rng = np.random.default_rng(2)
+    n = 400
+    o = np.column_stack([rng.uniform(-0.9, 0.9, n), np.zeros(n), rng.uniform(-0.9, 0.9, n)]).astype(np.float32)
+    d = np.tile(np.float32([0.0, 1.0, 0.0]), (n, 1))
+    tr = integ._transmittance(o, d, np.full(n, 0.7), _Counters())     # the sheet at 0.5 only
+    tri, _t, u, v = integ._intersect(o, d, _Counters())
+    g = integ._geometry(tri, u, v)
+    expect = 1.0 - rust.shade(g, None).presence
+    np.testing.assert_array_equal(tr, expect)
+    assert 0 < tr.mean() < 1 and set(np.unique(tr)) <= {0.0, 1.0}
+
+
+def test_texel_camera_rays_are_cosine_directions_about_the_texel_normal():
+    """The bake's texel camera casts, in the integrator's kernels, the cosine-distributed
+    directions of ``products.cosine_directions`` from the integrator's two camera uniforms,
+    mirrored above the geometric normal."""
+    from usdsmits.bake.products import TexelCamera, _above, cosine_directions
+    from usdsmits.trace.integrator import _uniform
+
+    rng = np.random.default_rng(4)
+    n_tex, spp, first = 50, 6, 1000
+    nrm = rng.normal(size=(n_tex, 3))
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    tan = rng.normal(size=(n_tex, 3))
+    tan[3] = nrm[3] * 2.0                     # degenerate tangent: any perpendicular
+    ng = nrm + 0.3 * rng.normal(size=(n_tex, 3))
+    ng /= np.linalg.norm(ng, axis=1, keepdims=True)
+    org = rng.normal(size=(n_tex, 3))
+    cam = TexelCamera(first, spp, org, nrm, tan)
+    cam.ng = ng
+    key = np.uint64(12345)
+    p0 = first * spp
+    m = n_tex * spp
+    o, d, pid = np.empty((m, 3), np.float32), np.empty((m, 3), np.float32), np.empty(m, np.uint64)
+    cam.path_rays(key, p0, 1, o, d, pid)
+    np.testing.assert_array_equal(pid, np.arange(p0, p0 + m, dtype=np.uint64))
+    texel = np.arange(m) // spp
+    want = _above(cosine_directions(nrm[texel], tan[texel], _uniform(key, pid, 0, 2)), ng[texel])
+    np.testing.assert_allclose(d, want, atol=1e-6)
+    np.testing.assert_array_equal(o, org[texel].astype(np.float32))
+    assert np.all(np.sum(d * ng[texel], axis=1) >= -1e-6)
+
+
+def test_lighting_product_direct_light_and_determinism(tmp_path, monkeypatch):
+    """The bake's lighting product: its direct light (the light kernels, area lights through their
+    own ``sample``) is the per-sample, per-light sum of ``L cos / pdf`` times the shadow rays'
+    transmittance, as a plain numpy loop computes it, bit for bit; the whole product does not
+    depend on the batch size or the number of threads."""
+    import usdsmits.bake.products as P
+    from usdsmits.trace.integrator import _Counters
+    from usdsmits.trace.lights import DistantLight
+
+    stage = _sphere_on_plane(tmp_path)
+    scene = load_usd_scene(stage)
+    shaders = _ball_material(scene, _MATERIALS["textured opacity"]())
+    lights = [_sky(), DistantLight([2.0, 1.8, 1.5], [0.4, 0.8, 0.3], angle_deg=12.0),
+              DistantLight([0.5, 0.5, 0.6], [-0.5, 0.7, 0.2])] + [lt for lt in load_lights(stage) if lt.is_area]
+    ball = np.flatnonzero(scene.material == 0)[::7]
+    pos = scene.positions[ball].mean(axis=1)
+    nrm = scene.geometric_normals()[ball].astype(np.float64)
+    tan = np.cross(nrm, [0.3, 0.9, 0.1])
+    alb = np.full((len(ball), 3), 0.5)
+
+    def tracer(threads):
+        tr = P.Tracer(scene, stage, lights, spp=6, max_depth=3, threads=threads, seed=3)
+        tr.shaders = shaders
+        return tr
+
+    first = 40
+    tr = tracer(1)
+    res1 = P.lighting_product(tr, first, pos, nrm, tan, ball, alb)
+    monkeypatch.setattr(P, "TRACE_BATCH", 6 * 5)
+    res2 = P.lighting_product(tracer(2), first, pos, nrm, tan, ball, alb)
+    for a, b in zip(res1, res2):
+        np.testing.assert_array_equal(a, b)
+    assert np.all(res1[1] > 0)
+    # the direct part against a numpy loop over the samples and lights
+    n = len(ball)
+    org = tr.origins(pos, nrm, ball)
+    integ = tr.integrator(P.TexelCamera(first, 6, org, nrm, tan), (first + n) * 6)
+    ws = integ._workspace(0)
+    got = np.zeros((n, 3))
+    P._direct_light(tr, integ, first, 0, n, np.ascontiguousarray(org), np.ascontiguousarray(nrm), got, ws)
+    want = np.zeros((n, 3))
+    ids = (first + np.arange(n)).astype(np.uint64)
+    for s in range(6):
+        pid = ids * np.uint64(6) + np.uint64(s)
+        for k, lt in enumerate(lights):
+            wi, le, dist, pdf = lt.sample(org, P.hash_uniform(pid, 100 + k, 2))
+            cos = np.sum(wi * nrm, axis=1)
+            w = np.where(np.isinf(pdf), 1.0, 1.0 / np.where((pdf > 0) & np.isfinite(pdf), pdf, 1.0))
+            w = np.where((pdf > 0) & (cos > 0), w, 0.0)
+            contrib = le * (cos * w)[:, None]
+            live = np.flatnonzero(np.any(contrib > 0, axis=1))
+            tmax = np.where(np.isfinite(dist[live]), dist[live] * (1.0 - 1e-4) - tr.eps, 1e30)
+            vis = integ._transmittance(np.ascontiguousarray(org[live], np.float32),
+                                       np.ascontiguousarray(wi[live], np.float32), tmax, _Counters())
+            want[live] += contrib[live] * vis[:, None]
+    want /= 6
+    np.testing.assert_array_equal(got, want)
+    assert 0 < np.mean(got > 0)

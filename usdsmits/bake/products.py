@@ -40,17 +40,21 @@ F0)`` plus the view-averaged highlight ``F0 + (1 − F0) / 21`` (Schlick average
 hemisphere of light, roughness loss ignored) plus the clearcoat's ``clearcoat · F0(ior)``; metallic
 texels use ``F0 = diffuseColor`` and no diffuse.  ``E`` per texel, ``spp`` samples:
 
-* direct light: one sample of every light per sample (``light.sample``, shadow rays through
-  cut-outs with the integrator's transmittance), ``E_dir = Σ L cosθ / pdf`` (delta lights ``L cosθ``);
+* direct light: one sample of every light per sample (the integrator's light kernels,
+  :func:`usdsmits.trace._wavefront.direct_rays`; area lights through ``light.sample``), shadow rays
+  through cut-outs with the integrator's transmittance, ``E_dir = Σ L cosθ / pdf`` (delta lights
+  ``L cosθ``), summed per texel in (sample, light) order;
 * indirect light: a cosine-distributed ray per sample traced by
   :class:`usdsmits.trace.integrator.Integrator` through a *texel camera* (ray origin = texel
-  position offset along the geometric normal by the integrator's epsilon); the radiance of rays
+  position offset along the geometric normal by the integrator's epsilon; the directions come
+  from the integrator's two camera uniforms of the path, in its kernels); the radiance of rays
   that hit a surface is kept (emission and everything reflected there, with global illumination),
   rays that miss every surface (they saw a light or the sky, which the direct part already
   counts) add nothing; ``E_ind / π`` = the mean.
 
-Random numbers are hashes of the texel's global index and the sample (the integrator's own
-seeding with pixel = ``texel * spp + sample``), so results do not depend on tiling.
+Both run per batch of whole texels on the tracer's threads.  Random numbers are hashes of the
+texel's global index and the sample (the integrator's own seeding with pixel = ``texel * spp +
+sample``), so results do not depend on tiling, batches or threads.
 
 Ambient occlusion
 -----------------
@@ -76,6 +80,7 @@ SUPERSAMPLE = 2          # sub-texel grid (per axis) for the normal-map variance
 AO_DISTANCE = 0.1        # AO ray length, as a fraction of the scene bounds diagonal
 PRODUCTS = ("material", "lighting", "ao")
 EVAL_BLOCK = 32768       # texels evaluated at once (memory bound; results are pointwise)
+TRACE_BATCH = 1 << 15    # paths traced at once by a lighting worker (results do not depend on it)
 
 
 # ---------------------------------------------------------------------------------------------- hashing
@@ -363,30 +368,36 @@ def fitted_albedo(arrays, sl=slice(None)):
 class TexelCamera:
     """A camera whose pixel ``texel * spp + sample`` is a cosine-distributed ray from a texel.
 
-    ``rays(px, py, W, H)``: ``floor(px)`` is the global pixel, ``px - floor(px)`` and ``py`` (the
-    integrator's jitter, row 0) the two uniforms of the direction."""
+    The integrator asks it for the rays of a run of paths (:meth:`path_rays`): the direction of
+    path ``p`` comes from the integrator's two camera uniforms of ``p`` (dimensions 0 and 1, its
+    pixel jitter), about the texel's shading normal (frame from its tangent), mirrored above its
+    geometric normal ``ng`` (when set), from the texel's origin."""
 
     path = "<texel camera>"
 
     def __init__(self, first_texel, spp, origins, normals, tangents):
         self.first = int(first_texel)
         self.spp = int(spp)
-        self.origins = np.asarray(origins, np.float64)
-        self.normals = np.asarray(normals, np.float64)
-        self.tangents = np.asarray(tangents, np.float64)
+        self.origins = np.ascontiguousarray(origins, np.float64)
+        self.normals = np.ascontiguousarray(normals, np.float64)
+        self.tangents = np.ascontiguousarray(tangents, np.float64)
         self.position = np.zeros(3)
         self.ng = None
         self.forward = np.array([0.0, 0.0, -1.0])
+        self._frames = None
 
-    def rays(self, px, py, width, height):
-        px = np.asarray(px, np.float64)
-        pix = np.floor(px)
-        u = np.stack([px - pix, np.asarray(py, np.float64) - np.floor(py)], axis=1)
-        texel = pix.astype(np.int64) // self.spp - self.first
-        d = cosine_directions(self.normals[texel], self.tangents[texel], u)
-        if self.ng is not None:
-            d = _above(d, self.ng[texel])
-        return (np.ascontiguousarray(self.origins[texel], np.float32), np.ascontiguousarray(d, np.float32))
+    def path_rays(self, key, p0, spp, o, d, pid):
+        """Rays (float32, into ``o d``) and ids (``pid``) of the integrator's paths ``p0 * spp ...``
+        (``spp`` the integrator's samples per pixel; see :func:`usdsmits.trace._wavefront.texel_rays`)."""
+        from usdsmits.trace import _wavefront as _wf
+
+        if self._frames is None:
+            frames = np.empty((len(self.normals), 9))
+            _wf.texel_frames(self.normals, self.tangents, frames)
+            self._frames = frames
+        ng = None if self.ng is None else np.ascontiguousarray(self.ng, np.float64)
+        _wf.texel_rays(key, np.int64(p0), np.int64(spp), np.int64(self.first), np.int64(self.spp), self.origins,
+                       self._frames, ng, o, d, pid)
 
 
 class Tracer:
@@ -412,6 +423,15 @@ class Tracer:
         self.ng = scene.geometric_normals().astype(np.float64)
         scale = max(self.diagonal, float(np.max(np.abs(b))), 1e-6)
         self.eps = 2e-5 * scale
+        self._lights_enc = None
+
+    def encoded_lights(self):
+        """The lights as the direct-light kernel reads them (:func:`usdsmits.trace._wavefront.encode_lights`
+        with the lights it does not sample itself marked external)."""
+        if self._lights_enc is None:
+            from usdsmits.trace import _wavefront as _wf
+            self._lights_enc = _wf.encode_lights(self.lights, external=True)
+        return self._lights_enc
 
     def integrator(self, camera, n_pixels):
         if self.shaders is None:
@@ -421,7 +441,9 @@ class Tracer:
                 self.shaders = self._material_shaders(self.scene, self.stage, warn=False)
         settings = self._RenderSettings(width=max(1, int(n_pixels)), height=1, spp=1, max_depth=self.max_depth,
                                         seed=self.seed, threads=self.threads)
-        return self._Integrator(self.scene, self.lights, self.shaders, camera, settings)
+        integ = self._Integrator(self.scene, self.lights, self.shaders, camera, settings)
+        integ.camera_sees_sky = False       # the lighting product keeps the paths that hit a surface
+        return integ
 
     def side_normals(self, normal, triangle):
         """Geometric normals turned to the shading normal's side."""
@@ -436,11 +458,45 @@ class Tracer:
         return position.astype(np.float64) + ng * side * self.eps
 
 
+def _direct_light(tracer: Tracer, integ, first_texel, a, b, org, nrm, out, ws):
+    """``out[a:b]``: the direct irradiance of texels ``a .. b - 1`` (every light, one sample each
+    per spp, shadow rays through cut-outs), summed over the samples and divided by spp."""
+    from usdsmits.trace import _wavefront as _wf
+    from usdsmits.trace.integrator import _Counters
+
+    spp = tracer.spp
+    kinds, par, blob = tracer.encoded_lights()
+    nl = kinds.size
+    if nl == 0:
+        out[a:b] = 0.0
+        return
+    m = (b - a) * spp * nl
+    f32, f64 = np.float32, np.float64
+    ext = [ws.get(f"dl_ext{j}", shp, f64) for j, shp in enumerate(((1, 3), (1, 3), 1, 1))]
+    if np.any(kinds == _wf.L_EXTERNAL):
+        # lights the kernel does not sample: their own vectorized sample, same uniforms
+        ext = [ws.get(f"dl_ext{j}", shp, f64) for j, shp in enumerate(((m, 3), (m, 3), m, m))]
+        texel_ids = (first_texel + np.arange(a, b)).astype(np.uint64)
+        for s in range(spp):
+            pid = texel_ids * np.uint64(spp) + np.uint64(s)
+            for k in np.flatnonzero(kinds == _wf.L_EXTERNAL):
+                rows = (np.arange(b - a) * spp + s) * nl + k
+                wi, le, dist, pdf = tracer.lights[k].sample(org[a:b], hash_uniform(pid, 100 + int(k), 2))
+                ext[0][rows], ext[1][rows], ext[2][rows], ext[3][rows] = wi, le, dist, pdf
+    so, sd = ws.get("dl_so", (m, 3), f32), ws.get("dl_sd", (m, 3), f32)
+    tmax, contrib, q_of = ws.get("dl_tmax", m, f64), ws.get("dl_c", (m, 3), f64), ws.get("dl_q", m, np.int64)
+    i64 = np.int64
+    k = _wf.direct_rays(i64(first_texel), i64(a), i64(b), i64(spp), org, nrm, kinds, par, blob, *ext, tracer.eps,
+                        so, sd, tmax, contrib, q_of)
+    vis = integ._transmittance(so[:k], sd[:k], tmax[:k], _Counters(), ws) if k else np.zeros(0)
+    _wf.direct_sum(contrib, q_of[:k], vis, i64(a), i64(b), i64(spp), i64(nl), out)
+
+
 def lighting_product(tracer: Tracer, first_texel, position, normal, tangent, triangle, albedo, progress=None):
     """Per-texel view-independent outgoing radiance (N, 3) and the mean incoming radiance (N, 3)."""
     from concurrent.futures import ThreadPoolExecutor
 
-    from usdsmits.trace.integrator import _Counters
+    from usdsmits.trace import _wavefront as _wf
 
     n = len(position)
     spp = tracer.spp
@@ -448,45 +504,26 @@ def lighting_product(tracer: Tracer, first_texel, position, normal, tangent, tri
         return np.zeros((0, 3)), np.zeros((0, 3))
     nrm = normal.astype(np.float64)
     nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-30)
-    org = tracer.origins(position, nrm, triangle)
+    nrm = np.ascontiguousarray(nrm)
+    org = np.ascontiguousarray(tracer.origins(position, nrm, triangle))
     cam = TexelCamera(first_texel, spp, org, nrm, tangent)
     cam.ng = tracer.side_normals(nrm, triangle)
     total_pixels = (first_texel + n) * spp
     integ = tracer.integrator(cam, total_pixels)
-    texel_ids = (first_texel + np.arange(n)).astype(np.uint64)
-    # -- direct light: every light, one sample each per spp
-    direct = np.zeros((n, 3))
-    c = _Counters()
-    for s in range(spp):
-        pid = texel_ids * np.uint64(spp) + np.uint64(s)
-        for k, lt in enumerate(tracer.lights):
-            u = hash_uniform(pid, 100 + k, 2)
-            wi, le, dist, pdf = lt.sample(org, u)
-            cos = np.sum(wi * nrm, axis=1)
-            w = np.where(np.isinf(pdf), 1.0, 1.0 / np.where((pdf > 0) & np.isfinite(pdf), pdf, 1.0))
-            w = np.where((pdf > 0) & (cos > 0), w, 0.0)
-            contrib = le * (cos * w)[:, None]
-            live = np.flatnonzero(np.any(contrib > 0, axis=1))
-            if live.size == 0:
-                continue
-            tmax = np.where(np.isfinite(dist[live]), dist[live] * (1.0 - 1e-4) - tracer.eps, 1e30)
-            vis = integ._transmittance(np.ascontiguousarray(org[live], np.float32),
-                                       np.ascontiguousarray(wi[live], np.float32), tmax, c)
-            direct[live] += contrib[live] * vis[:, None]
-    direct /= spp
-    # -- indirect: the integrator through the texel camera, in batches of whole texels
-    per = max(1, (1 << 15) // spp)
+    # in batches of whole texels: the direct light (every light, one sample each per spp), then
+    # the indirect light (the integrator through the texel camera)
+    per = max(1, TRACE_BATCH // spp)
     batches = [(a, min(n, a + per)) for a in range(0, n, per)]
+    direct = np.zeros((n, 3))
     indirect = np.zeros((n, 3))
 
     def work(rng):
         import numba
         numba.set_num_threads(1)
         a, b = rng
+        _direct_light(tracer, integ, first_texel, a, b, org, nrm, direct, integ._workspace(0))
         values, _c = integ.trace_batch((first_texel + a) * spp, (first_texel + b) * spp)
-        beauty = values["beauty"].reshape(b - a, spp, 3)
-        hit = np.isfinite(values["depth"]).reshape(b - a, spp)
-        indirect[a:b] = np.where(hit[..., None], beauty, 0.0).sum(axis=1) / spp
+        _wf.hit_means(np.int64(spp), values["beauty"], values["depth"], indirect[a:b])
         if progress is not None:
             progress(b - a)
 

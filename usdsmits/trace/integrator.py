@@ -9,9 +9,13 @@ one segment at a time:
    :mod:`usdsmits.trace.lights`, which are not scene triangles;
 2. **opacity**: a material's ``opacity`` with ``opacityThreshold > 0`` is a cutout (the surface is
    absent where ``opacity < opacityThreshold``); with threshold 0 it is a presence probability (the
-   ray passes through with probability ``1 - opacity``).  Up to :data:`MAX_CROSSINGS` cut-out
-   surfaces are skipped per segment.  Shadow rays see the same presence as a transmittance factor
-   (scenes without cut-out materials use Embree's occlusion query directly);
+   ray passes through with probability ``1 - opacity``, one uniform per crossing).  Up to
+   :data:`MAX_CROSSINGS` cut-out surfaces are skipped per segment.  Shadow rays see the same
+   presence as a transmittance factor (the product of ``1 - presence`` over the surfaces crossed;
+   scenes without cut-out materials use Embree's occlusion query directly).  Whether a material
+   has cut-outs is known before tracing: a constant opacity (textured networks included) is a
+   constant presence; only a connected opacity is evaluated per hit, alone
+   (:meth:`MaterialShader.presence_at`, without the rest of the network);
 3. emission: ``emissiveColor`` of the hit surface (both faces; not light-sampled), area lights hit by
    the ray and, for escaped rays, the dome and distant lights of non-zero angle (``radiance =
    intensity * 2^exposure * color * texture``), all weighted by multiple importance sampling against
@@ -40,23 +44,28 @@ dielectric) with one :class:`RenderWarning` per material.  Unbound geometry gets
 silently.  Constant networks are collapsed **once** in the canonical tangent frame (normal +z,
 tangent +x, bitangent +y); each hit gets that lobe set with its frames rotated into the hit's world
 tangent frame (exact: collapse is rotation-equivariant).  Textured networks are evaluated per batch
-of hits (``ShadingPoints`` with st, position and frame; st derivatives 0, i.e. the finest MIP level)
-and collapsed per point.
+of hits (``ShadingPoints`` with st, position and frame; st derivatives 0, i.e. the finest MIP level,
+always through the MIP-mapped lookups of :mod:`usdsmits.patterns`, whatever the number of hits)
+and collapsed per point; several threads evaluate them at once unless numba's threading layer is
+``workqueue`` (which cannot run the lookups' parallel kernels concurrently).
 
 **Determinism**: every random number is a counter-based hash of (seed, pixel, sample, segment,
 dimension), so an image does not depend on the batch partition or the number of threads; per-pixel
 sums run over the samples in order, so the same command gives bit-identical files.
 
 **Execution**: rays are cast by :mod:`usdsmits.trace.embree` (Embree 4 called from numba kernels,
-without the GIL; embreex when that library is not available).  Scenes without cut-out or textured
-materials take the fast path (:meth:`Integrator._trace_batch_fast`): each per-segment pass -- camera
-rays, surface interpolation, escaped-ray emission, light sampling, the MIS weights and shadow rays of
-next-event estimation, Russian roulette, the next rays, the per-pixel means -- is one ``nogil``
-kernel of :mod:`usdsmits.trace._wavefront`, between the BSDF kernels; the arrays live in a per-thread
-workspace reused from batch to batch (fresh arrays cost page faults).  Constant domes, distant and
-point lights are sampled and evaluated in the kernels, other lights through their vectorized
-methods.  Other scenes go through the general path (numpy passes, one material at a time); both
-paths compute the same numbers.
+without the GIL; embreex when that library is not available).  Every scene takes the kernel path
+(:meth:`Integrator._trace_batch_fast`): each per-segment pass -- camera rays, surface
+interpolation, presence decisions at cut-outs, escaped-ray emission, light sampling, the MIS
+weights and shadow rays of next-event estimation, shadow-ray transmittance, Russian roulette, the
+next rays, the per-pixel means -- is one ``nogil`` kernel of :mod:`usdsmits.trace._wavefront`,
+between the BSDF kernels and, for textured materials, the pattern network and the collapse of
+each material's group of hits; the arrays live in a per-thread workspace reused from batch to
+batch (fresh arrays cost page faults).  Domes (constant and lat-long), distant and point lights
+are sampled and evaluated in the kernels, area lights through their vectorized methods.
+``Integrator.path = "general"`` selects the numpy reference of the tests
+(:meth:`Integrator._trace_batch_general`: numpy passes, one material and one crossing at a time);
+both paths compute the same numbers, bit for bit.
 """
 
 from __future__ import annotations
@@ -172,22 +181,51 @@ def _presence(opacity, threshold):
     return np.clip(op, 0.0, 1.0)
 
 
+def _threadsafe_patterns():
+    """Whether pattern networks may be evaluated by several threads at once: their MIP lookups
+    are parallel numba kernels, which the ``workqueue`` threading layer cannot run concurrently."""
+    try:
+        return numba.threading_layer() != "workqueue"
+    except ValueError:          # no parallel kernel has run yet
+        return False
+
+
 class MaterialShader:
     """The shading of one material: a Smits :class:`~usdsmits.usd.material.MaterialGraph` (constant or
-    textured) or a :class:`usdsmits.Stack` of constants."""
+    textured) or a :class:`usdsmits.Stack` of constants.
+
+    ``has_cutout``: whether some hit may be (partly) absent; ``presence``: the constant presence
+    in [0, 1) of a material with cut-outs everywhere (None: fully present, or, for a textured
+    opacity, evaluated per hit by :meth:`presence_at`).  ``has_emission``: whether some hit may
+    emit.  Textured networks are evaluated with the MIP-mapped lookups (``fast=True``) at any
+    batch size, so a hit's values do not depend on how many hits are shaded with it."""
 
     def __init__(self, name, graph=None, stack=None):
         from usdsmits.patterns import ShadingPoints
+        from usdsmits.usd.material import Connection
 
         self.name = name
         self.graph = graph
         self.compiled = None
         self._lock = threading.Lock()
+        self._locked = True
+        self.presence = None
+        self._opacity = None            # the connected opacity of a textured network
         if graph is not None and not graph.is_constant():
             self.compiled = graph.compile()
             self.constant = False
-            self.has_cutout = True      # cannot know before evaluating
-            self.has_emission = True
+            op = graph.surface.get("opacity", 1.0)
+            thr = graph.surface.get("opacity_threshold", 0.0)
+            em = graph.surface.get("emissive_color", (0.0, 0.0, 0.0))
+            if isinstance(op, Connection) or isinstance(thr, Connection):
+                self._opacity = op
+                self._threshold = thr
+                self.has_cutout = True
+            else:
+                pres = float(_presence(op, float(thr)))
+                self.presence = None if pres >= 1.0 else pres
+                self.has_cutout = self.presence is not None
+            self.has_emission = isinstance(em, Connection) or bool(np.any(np.asarray(em, np.float64) > 0))
             return
         if stack is None:
             pt = ShadingPoints(st=np.zeros((1, 2)))
@@ -213,6 +251,43 @@ class MaterialShader:
 
         return cls(name, stack=Stack([Layer(SmitsParams(**DEFAULT_MATERIAL))]))
 
+    def _points(self, g, idx):
+        from usdsmits.patterns import ShadingPoints
+
+        sel = slice(None) if idx is None else idx
+        return ShadingPoints(st=g["st"][sel], position=g["position"][sel], normal=g["normal"][sel],
+                             tangent=g["tangent"][sel], bitangent=g["bitangent"][sel])
+
+    def _run(self, fn):
+        """``fn()`` under the lock when pattern evaluation is not thread-safe (the first call
+        always: it loads the textures and starts numba's threading layer)."""
+        if not self._locked:
+            return fn()
+        with self._lock:
+            out = fn()
+            self._locked = not _threadsafe_patterns()
+        return out
+
+    def presence_at(self, g, idx):
+        """Presence (m,) at hits ``idx`` of the geometry dict ``g`` (None: all), as :meth:`shade`
+        gives it (None: fully present); a textured opacity is evaluated alone."""
+        m = g["normal"].shape[0] if idx is None else idx.size
+        if self._opacity is None:
+            return None if self.presence is None else np.full(m, self.presence)
+        from usdsmits.usd.evaluate import _Evaluator
+
+        pts = self._points(g, idx)
+        graph = self.graph
+        where = f"{graph.file or '<graph>'}: <{graph.surface_path or graph.path}>"
+
+        def run():
+            ev = _Evaluator(graph, pts, self.compiled.working_space, True, self.compiled._objects)
+            return ev.value(self._opacity, "opacity", where), ev.value(self._threshold, "opacity_threshold", where)
+
+        op, thr = self._run(run)
+        pr = np.broadcast_to(_presence(np.asarray(op, np.float64).reshape(-1), float(thr)), (m,))
+        return None if np.all(pr >= 1.0) else np.ascontiguousarray(pr)
+
     def shade(self, g, idx, ws=None) -> _Shade:
         """Lobe sets at hits ``idx`` of the geometry dict ``g`` (position, normal, ng, tangent,
         bitangent, st); ``idx`` None: all of them.  ``ws``: a workspace (``get(name, shape,
@@ -230,12 +305,8 @@ class MaterialShader:
             em = None if self.emission is None else np.broadcast_to(self.emission, (m, 3))
             pr = None if self.presence is None else np.full(m, self.presence)
             return _Shade(_per_point((F, self.slot_row, self.slot_frame) + self.tables), em, pr)
-        from usdsmits.patterns import ShadingPoints
-
-        sel = slice(None) if idx is None else idx
-        pts = ShadingPoints(st=g["st"][sel], position=g["position"][sel], normal=n, tangent=t, bitangent=b)
-        with self._lock:    # pattern objects (texture caches) are shared by the workers
-            stack = self.compiled.evaluate(pts)
+        pts = self._points(g, idx)
+        stack = self._run(lambda: self.compiled.evaluate(pts, fast=True))
         lobes = stack.collapse(normal=n, tangent=t, face_normal=ng)
         em = np.broadcast_to(np.asarray(lobes.emission, np.float64).reshape(-1, 3), (m, 3))
         em = em if np.any(em > 0) else None
@@ -406,6 +477,15 @@ class Integrator:
         scale = max(float(np.linalg.norm(b[1] - b[0])), float(np.max(np.abs(b))), 1e-6)
         self.eps = 2e-5 * scale
         self.cutouts = any(sh.has_cutout for sh in self.shaders)
+        # per material: may it be absent somewhere; its constant presence (NaN: evaluated per hit)
+        self._cutmat = np.array([sh.has_cutout for sh in self.shaders], np.bool_)
+        self._mat_pres = np.array([np.nan if sh.has_cutout and sh.presence is None else
+                                   (1.0 if sh.presence is None else sh.presence) for sh in self.shaders], np.float64)
+        #: "fast" (the nogil kernels) or "general" (the numpy reference of the tests)
+        self.path = "fast"
+        #: whether camera rays that escape see the dome and distant lights (a bake's texel camera,
+        #: which keeps only the paths that hit a surface, turns it off)
+        self.camera_sees_sky = True
         self.area_lights = [lt for lt in self.lights if lt.is_area]
         self.infinite = [lt for lt in self.lights if lt.is_infinite and not lt.is_delta]
         self.sampled = (self.lights if settings.strategy != "bsdf" else [lt for lt in self.lights if lt.is_delta])
@@ -416,6 +496,7 @@ class Integrator:
         self._strategy = _wf.STRATEGY_CODE[settings.strategy]
         self._no_kinds = np.zeros(1, np.int64)
         self._no_par = np.zeros((1, _wf.LIGHT_PARAMS))
+        self._no_blob = np.zeros(1)
         self._want_st = any(not getattr(sh, "constant", True) for sh in self.shaders)
         self._tls = threading.local()
 
@@ -473,44 +554,70 @@ class Integrator:
         # s holds positions in the unsorted array: its material is mats[s[0]]
         return [(int(mats[s[0]]), s) for s in np.split(order, cuts) if s.size]
 
-    def _transmittance(self, o, d, tmax, c):
-        """Shadow-ray transmittance (m,) through cut-out surfaces (1 = unblocked)."""
-        if not self.cutouts:
-            return (~self._occluded(o, d, tmax, c)).astype(np.float64)
+    def _surface_at(self, ws, tri, u, v, rows, pre):
+        """Geometry dict of hits ``rows`` (workspace arrays named ``pre`` + field)."""
+        k = rows.size
+        g = {f: ws.get(pre + f, (k, 3), np.float64) for f in ("position", "normal", "ng", "tangent", "bitangent")}
+        g["st"] = ws.get(pre + "st", (k, 2), np.float64)
+        _wf.surface(self._P, self._N, self._T, self._ST, tri, u, v, g["position"], g["normal"], g["ng"],
+                    g["tangent"], g["bitangent"], g["st"], rows, self._want_st)
+        return g
+
+    def _presences(self, g, mat, pres):
+        """Presence of hits on cut-out materials (``mat`` their materials) into ``pres``."""
+        if _wf.const_presence(mat, self._mat_pres, pres):
+            for mi, sel in self._groups(mat):
+                if self._mat_pres[mi] != self._mat_pres[mi]:
+                    p = self.shaders[mi].presence_at(g, sel)
+                    if p is not None:
+                        pres[sel] = p
+
+    def _transmittance(self, o, d, tmax, c, ws=None):
+        """Shadow-ray transmittance (m,) float64 through cut-out surfaces (1 = unblocked, 0 =
+        blocked): the product of ``1 - presence`` over the surfaces crossed before ``tmax``, at
+        most :data:`MAX_CROSSINGS` of them (beyond that: blocked).  ``o``, ``d`` float32."""
+        ws = ws if ws is not None else _Workspace()
         m = len(o)
+        occ = self._occluded(o, d, tmax, c, out=ws.get("t_occ", m, np.bool_))
+        if not self.cutouts:
+            return (~occ).astype(np.float64)
         tr = np.ones(m)
-        live = np.arange(m)
-        o = o.copy()
-        left = np.asarray(tmax, np.float64).copy()
+        rows = np.flatnonzero(occ)
+        if rows.size == 0:
+            return tr
+        k = rows.size
+        oo = np.ascontiguousarray(o[rows])
+        dd = np.ascontiguousarray(d[rows])
+        left = np.asarray(tmax, np.float64)[rows]
+        trl = np.ones(k)
+        live = np.arange(k)
+        i64, f32 = np.int64, np.float32
         for _ in range(MAX_CROSSINGS):
-            if live.size == 0:
+            n = live.size
+            if n == 0:
                 break
-            tri, t, u, v = self._intersect(o[live], d[live], c)
-            c.rays -= live.size
-            c.shadow_rays += live.size
-            hit = (tri >= 0) & (t < left[live])
-            live = live[hit]
-            if live.size == 0:
+            o2, d2 = ws.get("t_o2", (n, 3), f32), ws.get("t_d2", (n, 3), f32)
+            _wf.gather_rays(live, oo, dd, o2, d2)
+            tri, t, u, v = self._intersect(o2, d2, c, out=(ws.get("t_tri", n, i64), ws.get("t_t", n, np.float64),
+                                                           ws.get("t_u", n, f32), ws.get("t_v", n, f32)))
+            c.rays -= n
+            c.shadow_rays += n
+            hit, mat = ws.get("t_hit", n, i64), ws.get("t_mat", n, np.int32)
+            htri, hu, hv = ws.get("t_htri", n, i64), ws.get("t_hu", n, f32), ws.get("t_hv", n, f32)
+            nh = _wf.shadow_hits(live, tri, t, left, self._mat, hit, htri, hu, hv, u, v, mat)
+            if nh == 0:
+                live = live[:0]
                 break
-            g = self._geometry(tri[hit], u[hit], v[hit])
-            pres = np.ones(live.size)
-            for mi, sel in self._groups(g["material"]):
-                sh = self.shaders[mi]
-                if not sh.has_cutout:
-                    continue
-                s = sh.shade(g, sel)
-                if s.presence is not None:
-                    pres[sel] = s.presence
-            tr[live] *= 1.0 - pres
-            keep = tr[live] > 0
-            live = live[keep]
-            p = g["position"][keep]
-            sgn = np.sign(np.sum(d[live] * g["ng"][keep], axis=1, keepdims=True))
-            newo = p + g["ng"][keep] * sgn * self.eps
-            left[live] -= np.linalg.norm(newo - o[live], axis=1)
-            o[live] = newo.astype(np.float32)
+            hit, mat = hit[:nh], mat[:nh]
+            g = self._surface_at(ws, htri, hu, hv, np.arange(nh, dtype=i64), "t_")
+            pres = ws.get("t_pres", nh, np.float64)
+            self._presences(g, mat, pres)
+            nxt = ws.get("t_live", nh, i64)
+            nl = _wf.transmit_step(hit, pres, g["position"], g["ng"], dd, self.eps, trl, oo, left, nxt)
+            live = nxt[:nl].copy()
         if live.size:
-            tr[live] = 0.0
+            trl[live] = 0.0
+        tr[rows] = trl
         return tr
 
     # -- MIS
@@ -528,23 +635,42 @@ class Integrator:
     # -- one batch of whole pixels
     def trace_batch(self, p0, p1):
         """Trace the paths of pixels ``p0 .. p1 - 1``: (per-pixel AOV values, counters)."""
-        if self.cutouts:
+        if self.path == "general":
             return self._trace_batch_general(p0, p1)
         return self._trace_batch_fast(p0, p1)
 
+    def _camera_rays(self, p0, n, o, d, pid):
+        """Rays and path ids of paths ``p0 * spp ...`` into ``o d pid`` (float32, uint64)."""
+        s = self.s
+        spp, W, H = s.spp, s.width, s.height
+        cam = self.camera
+        i64 = np.int64
+        if type(cam) is Camera:
+            persp = cam.ortho_width is None
+            _wf.camera_rays(self.key, i64(p0), i64(spp), i64(W), i64(H), cam.position, cam.axes,
+                            float(cam.tan_half_x) if persp else 0.0, 0.0 if persp else float(cam.ortho_width),
+                            persp, o, d, pid)
+        elif hasattr(cam, "path_rays"):
+            cam.path_rays(self.key, i64(p0), i64(spp), o, d, pid)
+        else:
+            _wf.path_ids(i64(p0), i64(spp), pid)
+            pix = p0 + np.arange(n) // spp
+            jit = _uniform(self.key, pid, 0, 2)
+            o[:], d[:] = cam.rays((pix % W) + jit[:, 0], (pix // W) + jit[:, 1], W, H)
+
     def _trace_batch_general(self, p0, p1):
-        """Any scene (cut-out and textured materials): numpy passes per segment and material."""
+        """The numpy reference of :meth:`_trace_batch_fast` (the tests compare them): numpy passes
+        per segment, crossing and material; the camera rays and the shadow-ray transmittance are
+        the kernel path's."""
         s = self.s
         spp = s.spp
         c = _Counters()
         npix = p1 - p0
         n = npix * spp
         slot = np.arange(n)
-        pix = p0 + slot // spp
-        pid = (pix.astype(np.uint64) * np.uint64(spp) + (slot % spp).astype(np.uint64))
-        W, H = s.width, s.height
-        jit = _uniform(self.key, pid, 0, 2)
-        o, d = self.camera.rays((pix % W) + jit[:, 0], (pix // W) + jit[:, 1], W, H)
+        pid = np.empty(n, np.uint64)
+        o, d = np.empty((n, 3), np.float32), np.empty((n, 3), np.float32)
+        self._camera_rays(p0, n, o, d, pid)
         radiance = np.zeros((n, 3))
         alpha = np.zeros(n)
         albedo = np.zeros((n, 3))
@@ -634,7 +760,7 @@ class Integrator:
                     radiance[slot[sel]] += beta[sel] * le * w[:, None]
                 if seg == 0:
                     alpha[slot[idx]] = 1.0
-            if escaped.any() and self.infinite:
+            if escaped.any() and self.infinite and (seg or self.camera_sees_sky):
                 idx = np.flatnonzero(escaped)
                 dd = d[idx].astype(np.float64)
                 for lt in self.infinite:
@@ -687,14 +813,13 @@ class Integrator:
         return ws
 
     def _trace_batch_fast(self, p0, p1):
-        """Scenes without cut-outs (constant materials): the per-segment work in nogil kernels of
-        :mod:`usdsmits.trace._wavefront`, the rays cast from them without the GIL."""
+        """Any scene: the per-segment work in nogil kernels of :mod:`usdsmits.trace._wavefront`, the
+        rays cast from them without the GIL; materials shaded per material group of hits."""
         s = self.s
         spp = s.spp
         c = _Counters()
         npix = p1 - p0
         n = npix * spp
-        W, H = s.width, s.height
         cam = self.camera
         ws = self._workspace(n)
         f32, f64, i64 = np.float32, np.float64, np.int64
@@ -704,16 +829,7 @@ class Integrator:
                        (("slot", n, i64), ("o", (n, 3), f32), ("d", (n, 3), f32), ("beta", (n, 3), f64),
                         ("pdf", n, f64), ("pp", (n, 3), f64))) for j in range(2)]
         slot, o, d, beta, pdf_prev, p_prev = state[0]
-        if type(cam) is Camera:
-            persp = cam.ortho_width is None
-            _wf.camera_rays(self.key, i64(p0), i64(spp), i64(W), i64(H), cam.position, cam.axes,
-                            float(cam.tan_half_x) if persp else 0.0, 0.0 if persp else float(cam.ortho_width),
-                            persp, o, d, pid)
-        else:
-            _wf.path_ids(i64(p0), i64(spp), pid)
-            pix = p0 + np.arange(n) // spp
-            jit = _uniform(self.key, pid, 0, 2)
-            o[:], d[:] = cam.rays((pix % W) + jit[:, 0], (pix // W) + jit[:, 1], W, H)
+        self._camera_rays(p0, n, o, d, pid)
         radiance, albedo, normal = (ws.get(k, (n, 3), f64) for k in ("radiance", "albedo", "normal"))
         alpha, depth = ws.get("alpha", n, f64), ws.get("depth", n, f64)
         # pdf_prev 0: the segment starts at the camera (no MIS)
@@ -733,10 +849,12 @@ class Integrator:
             dim = 2 + seg * _DIMS_PER_SEGMENT
             last = seg + 1 >= s.max_depth
             tri, hit_t, u, v = self._intersect(o, d, c, out=tuple(a[:m] for a in hit))
+            if self.cutouts:
+                self._cross_cutouts(ws, dim, o, d, slot, pid, tri, hit_t, u, v, c)
             on_light = no_light[:m]
             if self.area_lights:
                 on_light = self._area_light_hits(seg, o, d, hit_t, slot, beta, pdf_prev, p_prev, radiance, alpha)
-            if self.infinite:
+            if self.infinite and (seg or self.camera_sees_sky):
                 if self._enc_infinite is not None:
                     _wf.escaped_emission(tri, on_light, slot, d, beta, pdf_prev, *self._enc_infinite,
                                          float(len(self.sampled)), self._strategy, radiance)
@@ -765,6 +883,40 @@ class Integrator:
         _wf.pixel_means(i64(spp), radiance, alpha, albedo, normal, depth, beauty, o_alpha, o_albedo, o_normal, o_depth)
         values = dict(beauty=beauty, alpha=o_alpha, albedo=o_albedo, normal=o_normal, depth=o_depth)
         return values, c
+
+    def _cross_cutouts(self, ws, dim, o, d, slot, pid, tri, hit_t, u, v, c):
+        """Presence at the closest hits ``tri hit_t u v`` of rays ``o d`` on cut-out materials: rays
+        that pass through a surface are cast again from just beyond it (up to
+        :data:`MAX_CROSSINGS` surfaces; then they count as escaped); the hit arrays are updated in
+        place (``hit_t`` from the segment's origin)."""
+        m = tri.size
+        i64, f32 = np.int64, np.float32
+        rows, mat = ws.get("c_rows", m, i64), ws.get("c_mat", m, np.int32)
+        k = _wf.cut_rows(tri, self._mat, self._cutmat, rows, mat)
+        if k == 0:
+            return
+        oo = ws.get("c_oo", (m, 3), f32)
+        oo[:] = o
+        trav = ws.get("c_trav", m, np.float64)
+        trav[:] = 0.0
+        gone_buf = ws.get("c_gone", m, i64)
+        for cross in range(MAX_CROSSINGS):
+            if k == 0:
+                break
+            r, mt = rows[:k], mat[:k]
+            g = self._surface_at(ws, tri, u, v, r, "c_")
+            pres = ws.get("c_pres", k, np.float64)
+            self._presences(g, mt, pres)
+            ng_ = _wf.cross_step(self.key, i64(dim + _D_CROSS + cross), r, pres, pid, slot, g["position"], g["ng"], d,
+                                 self.eps, cross == MAX_CROSSINGS - 1, oo, trav, tri, hit_t, gone_buf)
+            if ng_ == 0:
+                break
+            gone = gone_buf[:ng_]
+            o2, d2 = ws.get("c_o2", (ng_, 3), f32), ws.get("c_d2", (ng_, 3), f32)
+            _wf.gather_rays(gone, oo, d, o2, d2)
+            tri2, t2, u2, v2 = self._intersect(o2, d2, c, out=(ws.get("c_tri", ng_, i64), ws.get("c_t", ng_, np.float64),
+                                                               ws.get("c_u", ng_, f32), ws.get("c_v", ng_, f32)))
+            k = _wf.cross_scatter(gone, tri2, t2, u2, v2, trav, self._mat, self._cutmat, tri, hit_t, u, v, rows, mat)
 
     def _area_light_hits(self, seg, o, d, hit_t, slot, beta, pdf_prev, p_prev, radiance, alpha):
         """Rays that reach an analytic area light before any surface: their emission (MIS-weighted);
@@ -851,9 +1003,9 @@ class Integrator:
         delta = ws.get("delta", m, np.bool_)
         wi32 = ws.get("wi32", (3, m), dt)
         enc = self._enc_sampled
-        kinds, par = enc if enc is not None else (self._no_kinds, self._no_par)
+        kinds, par, blob = enc if enc is not None else (self._no_kinds, self._no_par, self._no_blob)
         _wf.group_setup(self.key, np.int64(dim + _D_LIGHT), np.int64(dim + _D_BSDF), act, slot, pid, pos, kinds, par,
-                        enc is not None, ids, ub, wi, le, dist, lpdf, delta, wi32)
+                        blob, enc is not None, ids, ub, wi, le, dist, lpdf, delta, wi32)
         # -- next-event estimation
         if self.sampled:
             if enc is None:
@@ -872,9 +1024,12 @@ class Integrator:
             target = ws.get("target", m, np.int64)
             k = _wf.nee_shadow_rays(act, slot, beta, pos, ng, wi, le, dist, lpdf, delta, f, float(nl), mis,
                                     self.eps, so, sdir, tmax, contrib, target)
-            if k:
+            if k and not self.cutouts:
                 occ = self._occluded(so[:k], sdir[:k], tmax[:k], c, out=ws.get("occ", k, np.bool_))
                 _wf.add_unoccluded(contrib[:k], target[:k], occ, radiance)
+            elif k:
+                vis = self._transmittance(so[:k], sdir[:k], tmax[:k], c, ws)
+                _wf.add_visible(contrib[:k], target[:k], vis, radiance)
         # -- BSDF sample, Russian roulette, the next rays
         wi3, wt = ws.get("wi3", (3, m), dt), ws.get("wt", (3, m), dt)
         pdf, lobe = ws.get("bpdf", m, dt), ws.get("lobe", m, np.int32)
@@ -1026,7 +1181,7 @@ class Integrator:
                      seconds=round(seconds, 4), paths_per_second=paths / seconds if seconds > 0 else None,
                      embree_seconds=round(totals.embree_s, 4),
                      embree_fraction=totals.embree_s / (seconds * s.threads) if seconds > 0 else None,
-                     embree=self.embree_backend, path="general" if self.cutouts else "fast")
+                     embree=self.embree_backend, path=self.path)
         return RenderResult(film.aovs(), stats)
 
     @property

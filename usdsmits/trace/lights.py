@@ -464,6 +464,12 @@ class DomeLight(Light):
         self._col_cdf = np.concatenate([np.zeros((h, 1)), cond], axis=1)
         self._col_cdf[:, -1] = 1.0
         self._row_cdf[-1] = 1.0
+        # the record the numba kernels of usdsmits.trace._wavefront read (the integrator's and ours)
+        from usdsmits.trace import _wavefront as _wf
+        self._record = _wf.dome_record(self.to_local, self._row_cdf, self._col_cdf, self._f, self.texture)
+        self._par = np.zeros((1, _wf.LIGHT_PARAMS))
+        self._par[0, :3] = self.emission
+        self._par[0, 3:7] = (0, w, h, self._total)
 
     def _to_world(self, d_local):
         # to_local is orthonormal (rotation), so its inverse is its transpose
@@ -492,14 +498,21 @@ class DomeLight(Light):
     def local_direction(self, wi):
         return _normalize(np.asarray(wi, float).reshape(-1, 3) @ self.to_local)
 
+    def _eval(self, wi):
+        from usdsmits.trace import _wavefront as _wf
+        wi = np.ascontiguousarray(np.asarray(wi, float).reshape(-1, 3))
+        le = np.empty((len(wi), 3))
+        pdf = np.empty(len(wi))
+        _wf.dome_tex_eval_many(self._par, self._record, wi, le, pdf)
+        return le, pdf
+
     def radiance(self, wi):
         """Radiance arriving from direction ``wi`` (the escaped ray's direction)."""
         wi = np.asarray(wi, float).reshape(-1, 3)
         if self.texture is None:
             return np.broadcast_to(self.emission, (len(wi), 3)).copy()
-        u, v = self._uv_from_dir(self.local_direction(wi))
-        x, y = self._pixel(u, v)
-        return self.texture[y, x] * self.emission
+        # nearest pixel of (u, v) = _uv_from_dir(local_direction(wi)), times the emission
+        return self._eval(wi)[0]
 
     def sample(self, points, u):
         p = _as_points(points)
@@ -512,34 +525,21 @@ class DomeLight(Light):
             wi = np.stack([r * np.cos(phi), r * np.sin(phi), z], -1)
             return (wi, np.broadcast_to(self.emission, (n, 3)).copy(), np.full(n, np.inf),
                     np.full(n, _INV_4PI))
-        h, w = self.height, self.width
-        y = np.clip(np.searchsorted(self._row_cdf, u[:, 0], side="right") - 1, 0, h - 1)
-        c0, c1 = self._row_cdf[y], self._row_cdf[y + 1]
-        fy = np.clip((u[:, 0] - c0) / np.where(c1 > c0, c1 - c0, 1.0), 0.0, 1.0 - 1e-12)
-        cdf = self._col_cdf[y]                                       # (n, w+1)
-        x = np.clip(np.sum(cdf[:, 1:] <= u[:, 1:2], axis=1), 0, w - 1)
-        a, b = cdf[np.arange(n), x], cdf[np.arange(n), x + 1]
-        fx = np.clip((u[:, 1] - a) / np.where(b > a, b - a, 1.0), 0.0, 1.0 - 1e-12)
-        uu = (x + fx) / w
-        vv = (y + fy) / h
-        d_local = self._dir_from_uv(uu, vv)
-        wi = self._to_world(d_local)
-        sin_t = np.sqrt(np.maximum(0.0, 1 - d_local[:, 1] ** 2))
-        p_uv = self._f[y, x] * (w * h) / self._total
-        pdf = np.where(sin_t > 0, p_uv / (2 * math.pi ** 2 * np.maximum(sin_t, 1e-300)), 0.0)
-        radiance = self.texture[y, x] * self.emission
+        # the kernel of the integrator (usdsmits.trace._wavefront.dome_tex_sample): the row from
+        # _row_cdf, the column from the row's _col_cdf, continuous within the pixel; the direction
+        # _to_world(_dir_from_uv(u, v)); pdf p(u, v) / (2 pi^2 sin theta), p(u, v) = _f w h / total
+        from usdsmits.trace import _wavefront as _wf
+        wi = np.empty((n, 3))
+        radiance = np.empty((n, 3))
+        pdf = np.empty(n)
+        _wf.dome_tex_sample_many(self._par, self._record, np.ascontiguousarray(u), wi, radiance, pdf)
         return wi, radiance, np.full(n, np.inf), pdf
 
     def pdf(self, points, wi):
         wi = np.asarray(wi, float).reshape(-1, 3)
         if self.texture is None:
             return np.full(len(wi), _INV_4PI)
-        d = self.local_direction(wi)
-        u, v = self._uv_from_dir(d)
-        x, y = self._pixel(u, v)
-        sin_t = np.sqrt(np.maximum(0.0, 1 - d[:, 1] ** 2))
-        p_uv = self._f[y, x] * (self.width * self.height) / self._total
-        return np.where(sin_t > 0, p_uv / (2 * math.pi ** 2 * np.maximum(sin_t, 1e-300)), 0.0)
+        return self._eval(wi)[1]
 
 
 def default_dome(intensity: float = 1.0, color=(1.0, 1.0, 1.0)) -> DomeLight:
