@@ -88,10 +88,21 @@ value-copy baselines (color → base/diffuse color, roughness, metallic; coat la
 with models made by :func:`model` (or any callable ``f(wo, wi) -> (M, 3)`` BSDF × cos).
 ``sphere_render(model) -> (64, 64, 3)``: the fixed lit-sphere render.
 
+``prepare(src, lobes=None) -> FitSource``: a source prepared once for several of the fits above
+(its collapse, the collapse's reflected lobes packed for the compiled fits, the stack's
+presence-weighted scalars), passed as their ``src``; a bake fits every target of a block of
+texels from one.
+
 ``src`` on the Smits side is a Stack (layers bottom to top), a SmitsParams, or a LobeSet;
 ``dropped`` is a sorted list of feature names the target could not hold (see
 :data:`FEATURES`), over all points. Invalid input raises :class:`usdsmits.SmitsError` naming the
 field.
+
+*Compiled fits.* The forward fits (Smits → UsdPreviewSurface, OpenPBR, Standard Surface, one Smits
+layer) run per point in numba kernels (nogil, cached), one pass over the points per fit, a few
+hundred nanoseconds a point; the table lookups the inverse fits use from numpy are the same
+compiled per-point functions. tests/test_fit.py::test_compiled_fits_reproduce_the_numpy_reference
+holds them to the numbers of the numpy implementation they replaced.
 """
 
 from __future__ import annotations
@@ -120,6 +131,7 @@ __all__ = [
     "preview_to_smits", "openpbr_to_smits", "standard_surface_to_smits",
     "copy_to_preview", "copy_to_openpbr", "copy_to_standard_surface",
     "conversion_errors", "conversion_errors_batch", "BatchValues", "BATCH_QUADRATURE", "model", "sphere_render", "load_tables", "FEATURES", "TABLE_PATH",
+    "prepare", "FitSource",
 ]
 
 TABLE_PATH = os.path.join(os.path.dirname(os.path.abspath(__file__)), "tables", "fits.npz")
@@ -389,6 +401,29 @@ import cmath  # noqa: E402
 import numba as _nb  # noqa: E402
 
 _NJ = dict(cache=True, nogil=True)
+#: the forward fits' kernels: numpy's division semantics (inf / nan, as the numpy code they replaced),
+#: and no exception paths, so that the small per-point functions inline into the loops. (They inline
+#: microfacet's per-point table functions too: numba's cache notices edits of this file only, so an
+#: edit of those needs this file touched, or its __pycache__ cleared.)
+_NJF = dict(cache=True, nogil=True, error_model="numpy")
+
+
+from numba.core.extending import intrinsic as _intrinsic  # noqa: E402
+from numba.np.arrayobj import make_array as _make_array, populate_array as _populate_array  # noqa: E402
+
+
+@_intrinsic
+def _unmanaged(typingctx, arr):
+    """A view of ``arr`` without a reference count: the fits' per-point functions take their
+    tables and rows as such views, so that passing them costs no atomic reference counting. The
+    caller keeps ``arr`` alive (an argument of the enclosing kernel)."""
+    def codegen(context, builder, sig, args):
+        src = _make_array(arr)(context, builder, value=args[0])
+        dst = _make_array(arr)(context, builder)
+        _populate_array(dst, data=src.data, shape=src.shape, strides=src.strides, itemsize=src.itemsize,
+                        meminfo=None)
+        return dst._getvalue()
+    return arr(arr), codegen
 
 
 @_nb.njit(**_NJ)
@@ -1033,65 +1068,203 @@ def load_tables(path=None):
         return {k: z[k] for k in z.files}
 
 
-def _interp_idx(x, axis):
-    x = np.clip(x, axis[0], axis[-1])
-    i = np.clip(np.searchsorted(axis, x) - 1, 0, len(axis) - 2)
-    f = (x - axis[i]) / (axis[i + 1] - axis[i])
-    return i, f
+#: A family's tables as the compiled fits read them: one float64 buffer (:func:`_family_buffer`; one
+#: array, so that the per-point functions take it without the reference counting a tuple of arrays
+#: costs). Header (_FB_HEAD values): 0–2 the sizes nc, ns, nls; 3–4 the cones' range (degrees);
+#: 5–6 ln of the single-lobe roughness at its ends; 7–8 the cone clamp (K.CONE_MIN/MAX_DEGREES);
+#: 9–10 the single-lobe roughness at its ends; 11–13 the inverse node spacing of the ln-cone, share
+#: and Lambertian-share axes. Then ln cones (nc), shares (ns), the single-lobe roughness made
+#: monotone (nc), Lambertian shares (nls), the merge table (nc·nc·ns·3), the Lambertian table
+#: (nc·nls·3) and the slopes of ln cone over the single-lobe roughness (nc − 1).
+_FB_HEAD = 16
 
 
-@_nb.njit(cache=True, nogil=True)
-def _nb_axis(x, axis):
-    """(index, fraction) of ``x`` on the increasing ``axis`` (as :func:`_interp_idx`)."""
-    n = axis.shape[0]
-    if x < axis[0]:
-        x = axis[0]
-    if x > axis[n - 1]:
-        x = axis[n - 1]
-    lo, hi = 0, n                      # searchsorted(axis, x, 'left')
-    while lo < hi:
-        mid = (lo + hi) >> 1
-        if axis[mid] < x:
-            lo = mid + 1
-        else:
-            hi = mid
-    i = min(max(lo - 1, 0), n - 2)
-    return i, (x - axis[i]) / (axis[i + 1] - axis[i])
+@lru_cache(maxsize=4)
+def _family_buffer(family):
+    T = load_tables()
+    cones, shares, lshares = T["cones"], T["shares"], T["lambert_shares"]
+    nc, ns, nls = len(cones), len(shares), len(lshares)
+    if shares[-1] != 1.0:
+        raise SmitsError("tables: the share axis must end at 1 (see _nb_single_ij)")
+    # the single-lobe roughness over the cones (made monotone) for the inverse lookup
+    g = np.maximum.accumulate(T[f"merge_{family}"][np.arange(nc), np.arange(nc), -1, 0])
+    lg = np.log(np.maximum(g, 1e-6))
+    gc = np.maximum(g, 1e-6)
+    lc = _log_cones()
+    gx = g + np.arange(nc) * 1e-9
+    head = [nc, ns, nls, cones[0], cones[-1], lg[0], lg[-1], K.CONE_MIN_DEGREES, K.CONE_MAX_DEGREES, gc[0], gc[-1],
+            (nc - 1) / (lc[-1] - lc[0]), (ns - 1) / (shares[-1] - shares[0]), (nls - 1) / (lshares[-1] - lshares[0]),
+            0, 0]
+    assert len(head) == _FB_HEAD
+    parts = (head, lc, shares, gx, lshares, T[f"merge_{family}"].ravel(), T[f"lambert_{family}"].ravel(),
+             (lc[1:] - lc[:-1]) / (gx[1:] - gx[:-1]))
+    return np.ascontiguousarray(np.concatenate([np.asarray(x, np.float64).ravel() for x in parts]))
 
 
-@_nb.njit(cache=True, nogil=True)
-def _nb_merge_lookup(tab, lc, shares, cmin, cmax, cs, cb, sh, out):
+@_nb.njit(**_NJF)
+def _nb_axis(x, buf, off, n, inv):
+    """(index, fraction) of ``x`` on the increasing axis ``buf[off:off + n]``: ``x`` clamped to the
+    axis, the cell left of ``searchsorted(axis, x)`` (a node ends the cell below it). The cell is
+    guessed as on a uniform axis of ``inv`` nodes per unit and moved to the one ``searchsorted``
+    gives (the tables' axes are uniform in ln cone and in share: the moves are rare)."""
+    a0, an = buf[off], buf[off + n - 1]
+    if x < a0:
+        x = a0
+    if x > an:
+        x = an
+    u = (x - a0) * inv
+    i = int(u) if u >= 0.0 else 0           # (a NaN x: the first cell, as searchsorted's)
+    i = min(max(i, 0), n - 2)
+    while i > 0 and buf[off + i] >= x:
+        i -= 1
+    while i < n - 2 and buf[off + i + 1] < x:
+        i += 1
+    return i, (x - buf[off + i]) / (buf[off + i + 1] - buf[off + i])
+
+
+@_nb.njit(**_NJF)
+def _nb_cone_at(fb, cone):
+    """(index, fraction) of a cone (degrees, clamped to the table's) on the tables' ln-cone axis."""
+    return _nb_axis(math.log(min(max(cone, fb[3]), fb[4])), fb, _FB_HEAD, int(fb[0]), fb[11])
+
+
+@_nb.njit(**_NJF)
+def _nb_merge_ij(fb, i, fi, j, fj, share):
+    """The merge table at cone coordinates (i, fi), (j, fj) (:func:`_nb_cone_at`) and ``share``:
+    (roughness, gain, residual), trilinear."""
+    nc, ns, nls = int(fb[0]), int(fb[1]), int(fb[2])
+    k, fk = _nb_axis(share, fb, _FB_HEAD + nc, ns, fb[12])
+    mg = _FB_HEAD + 2 * nc + ns + nls
+    a0 = a1 = a2 = 0.0
+    for di in range(2):
+        wi_ = fi if di else 1.0 - fi
+        for dj in range(2):
+            wj = fj if dj else 1.0 - fj
+            for dk in range(2):
+                w = wi_ * wj * (fk if dk else 1.0 - fk)
+                o = mg + (((i + di) * nc + j + dj) * ns + k + dk) * 3
+                a0 += w * fb[o]
+                a1 += w * fb[o + 1]
+                a2 += w * fb[o + 2]
+    return a0, a1, a2
+
+
+@_nb.njit(**_NJF)
+def _nb_single_ij(fb, i, fi):
+    """``_nb_merge_ij(fb, i, fi, i, fi, 1.0)``: share 1 is the share axis's last node (fraction
+    exactly 1 in the last cell), so the terms left out are exact zeros."""
+    nc, ns, nls = int(fb[0]), int(fb[1]), int(fb[2])
+    mg = _FB_HEAD + 2 * nc + ns + nls
+    a0 = a1 = a2 = 0.0
+    for di in range(2):
+        wi_ = fi if di else 1.0 - fi
+        for dj in range(2):
+            w = wi_ * (fi if dj else 1.0 - fi) * 1.0
+            o = mg + (((i + di) * nc + i + dj) * ns + ns - 1) * 3
+            a0 += w * fb[o]
+            a1 += w * fb[o + 1]
+            a2 += w * fb[o + 2]
+    return a0, a1, a2
+
+
+@_nb.njit(**_NJF)
+def _nb_merge_at(fb, c_sharp, c_broad, share):
+    """:func:`merge_lookup` of one point: (roughness, gain, residual), trilinear in
+    ln cone × ln cone × share (cones clamped to the table's)."""
+    i, fi = _nb_cone_at(fb, c_sharp)
+    j, fj = _nb_cone_at(fb, c_broad)
+    return _nb_merge_ij(fb, i, fi, j, fj, share)
+
+
+@_nb.njit(**_NJF)
+def _nb_lambert_ij(fb, i, fi, share):
+    """The Lambertian-merge table at cone coordinates (i, fi) and ``share``, bilinear."""
+    nc, ns, nls = int(fb[0]), int(fb[1]), int(fb[2])
+    ls = _FB_HEAD + 2 * nc + ns
+    k, fk = _nb_axis(min(max(share, 0.0), 1.0), fb, ls, nls, fb[13])
+    lb = ls + nls + nc * nc * ns * 3
+    a0 = a1 = a2 = 0.0
+    for di in range(2):
+        wi_ = fi if di else 1.0 - fi
+        for dk in range(2):
+            w = wi_ * (fk if dk else 1.0 - fk)
+            o = lb + ((i + di) * nls + k + dk) * 3
+            a0 += w * fb[o]
+            a1 += w * fb[o + 1]
+            a2 += w * fb[o + 2]
+    return a0, a1, a2
+
+
+@_nb.njit(**_NJF)
+def _nb_lambert_residual_end(fb, i, fi, end):
+    """The residual of ``_nb_lambert_ij(fb, i, fi, share)`` at share 0 (``end`` 0) or 1 (``end`` 1):
+    the shares' first and last nodes (fraction exactly 0 in the first cell, 1 in the last), so
+    the terms left out are exact zeros."""
+    nc, ns, nls = int(fb[0]), int(fb[1]), int(fb[2])
+    lb = _FB_HEAD + 2 * nc + ns + nls + nc * nc * ns * 3
+    k = (nls - 1) * end
+    a2 = 0.0
+    for di in range(2):
+        a2 += (fi if di else 1.0 - fi) * 1.0 * fb[lb + ((i + di) * nls + k) * 3 + 2]
+    return a2
+
+
+@_nb.njit(**_NJF)
+def _nb_lambert_at(fb, cone, share):
+    """:func:`lambert_lookup` of one point: (roughness, gain, residual), bilinear in ln cone × share."""
+    i, fi = _nb_cone_at(fb, cone)
+    return _nb_lambert_ij(fb, i, fi, share)
+
+
+@_nb.njit(**_NJF)
+def _nb_cone_for_roughness(fb, roughness):
+    """:func:`cone_for_roughness` of one point."""
+    nc, ns = int(fb[0]), int(fb[1])
+    # the lookups interpolate g linearly in ln(cone): invert exactly that
+    nls = int(fb[2])
+    slopes = _FB_HEAD + 2 * nc + ns + nls + nc * nc * ns * 3 + nc * nls * 3
+    c = math.exp(mf._nb_interp_at(roughness, fb, _FB_HEAD + nc + ns, fb, _FB_HEAD, nc, fb, slopes))
+    rr = max(roughness, 1e-6)
+    if not (rr >= fb[9] and rr <= fb[10]):  # (inside the table's range, ln rr is inside too)
+        r = math.log(rr)
+        # extrapolate proportionally beyond the table (cone ∝ roughness for narrow lobes)
+        if r < fb[5]:
+            c = fb[3] * math.exp(r - fb[5])
+        if r > fb[6]:
+            c = fb[4]
+    return min(max(c, fb[7]), fb[8])
+
+
+@_nb.njit(**_NJF)
+def _nb_merge_lookup(fb, cs, cb, sh, out):
     for p in range(cs.shape[0]):
-        i, fi = _nb_axis(math.log(min(max(cs[p], cmin), cmax)), lc)
-        j, fj = _nb_axis(math.log(min(max(cb[p], cmin), cmax)), lc)
-        k, fk = _nb_axis(sh[p], shares)
-        a0 = a1 = a2 = 0.0
-        for di in range(2):
-            wi_ = fi if di else 1.0 - fi
-            for dj in range(2):
-                wj = fj if dj else 1.0 - fj
-                for dk in range(2):
-                    w = wi_ * wj * (fk if dk else 1.0 - fk)
-                    a0 += w * tab[i + di, j + dj, k + dk, 0]
-                    a1 += w * tab[i + di, j + dj, k + dk, 1]
-                    a2 += w * tab[i + di, j + dj, k + dk, 2]
-        out[p, 0] = a0
-        out[p, 1] = a1
-        out[p, 2] = a2
+        out[p, 0], out[p, 1], out[p, 2] = _nb_merge_at(fb, cs[p], cb[p], sh[p])
+
+
+@_nb.njit(**_NJF)
+def _nb_lambert_lookup(fb, cone, share, out):
+    for p in range(cone.shape[0]):
+        out[p, 0], out[p, 1], out[p, 2] = _nb_lambert_at(fb, cone[p], share[p])
+
+
+@_nb.njit(**_NJF)
+def _nb_cones_for_roughness(fb, g, out):
+    for p in range(g.shape[0]):
+        out[p] = _nb_cone_for_roughness(fb, g[p])
+
+
+def _flat(*arrays):
+    """Broadcast arrays, their shape, and each as a contiguous float64 vector."""
+    b = np.broadcast_arrays(*(np.asarray(a, dtype=np.float64) for a in arrays))
+    return b[0].shape, [np.ascontiguousarray(a).ravel() for a in b]
 
 
 def merge_lookup(family, c_sharp, c_broad, share):
     """(roughness, gain, residual) of the best single target lobe for two white Smits lobes
     (trilinear in ln cone × ln cone × share on the ``merge_<family>`` table)."""
-    T = load_tables()
-    cs, cb, sh = np.broadcast_arrays(np.asarray(c_sharp, dtype=np.float64), np.asarray(c_broad, dtype=np.float64),
-                                     np.asarray(share, dtype=np.float64))
-    shape = cs.shape
+    shape, (cs, cb, sh) = _flat(c_sharp, c_broad, share)
     out = np.empty((cs.size, 3))
-    cones = T["cones"]
-    _nb_merge_lookup(T[f"merge_{family}"], _log_cones(), T["shares"], float(cones[0]), float(cones[-1]),
-                     np.ascontiguousarray(cs).ravel(), np.ascontiguousarray(cb).ravel(),
-                     np.ascontiguousarray(sh).ravel(), out)
+    _nb_merge_lookup(_family_buffer(family), cs, cb, sh, out)
     out = out.reshape(shape + (3,))
     return out[..., 0], out[..., 1], out[..., 2]
 
@@ -1110,56 +1283,19 @@ def single_lookup(family, cone):
 def lambert_lookup(family, cone, share):
     """(roughness, gain, residual) of the best single target lobe for one white Smits lobe of
     ``cone`` degrees holding energy share ``share`` plus a white Lambertian holding 1 − share."""
-    T = load_tables()
-    tab = T[f"lambert_{family}"]
-    lc = np.log(T["cones"])
-    i, fi = _interp_idx(np.log(np.clip(cone, T["cones"][0], T["cones"][-1])), lc)
-    k, fk = _interp_idx(np.clip(np.asarray(share, dtype=np.float64), 0, 1), T["lambert_shares"])
-    out = 0.0
-    for di, wi_ in ((0, 1 - fi), (1, fi)):
-        for dk, wk in ((0, 1 - fk), (1, fk)):
-            out = out + (wi_ * wk)[..., None] * tab[i + di, k + dk]
+    shape, (c, s) = _flat(cone, share)
+    out = np.empty((c.size, 3))
+    _nb_lambert_lookup(_family_buffer(family), c, s, out)
+    out = out.reshape(shape + (3,))
     return out[..., 0], out[..., 1], out[..., 2]
-
-
-def _lambert_merge(family, g, f0, f90, lam):
-    """Merge a fitted highlight (roughness ``g``, gain-applied ``f0``/``f90``) with a Lambertian
-    of color ``lam`` (P, 3) into one target lobe: (roughness, F0, F90, merged). Used where the
-    target is a metal (no diffuse to hold the Smits metal's Lambertian part)."""
-    c = cone_for_roughness(family, g)
-    _, k = single_lookup(family, c)
-    hp, hq = f0 / np.maximum(k, 1e-9)[:, None], f90 / np.maximum(k, 1e-9)[:, None]
-    eh = _lum(hp * (1 - _ET) + hq * _ET)
-    el = _lum(lam)
-    tot = eh + el
-    share = np.where(tot > 0, eh / np.where(tot > 0, tot, 1.0), 1.0)
-    g2, k2, r2 = lambert_lookup(family, c, share)
-    # only where one lobe holds both well (a broad highlight): what merging costs over fitting the
-    # highlight and the Lambertian alone stays under COAT_SPLIT; else the Lambertian stays a diffuse
-    # (a sharp highlight under dust keeps its roughness)
-    _, _, r_h = lambert_lookup(family, c, np.ones_like(share))
-    _, _, r_l = lambert_lookup(family, c, np.zeros_like(share))
-    on = (el > 1e-9) & (r2 - (share * r_h + (1 - share) * r_l) <= COAT_SPLIT)
-    return (np.where(on, g2, g), np.where(on[:, None], k2[:, None] * (hp + lam), f0),
-            np.where(on[:, None], k2[:, None] * (hq + lam), f90), on)
 
 
 def cone_for_roughness(family, roughness):
     """Inverse of :func:`single_lookup`: the Smits cone (degrees) whose best fit is ``roughness``."""
-    T = load_tables()
-    cones = T["cones"]
-    g = T[f"merge_{family}"][np.arange(len(cones)), np.arange(len(cones)), -1, 0]
-    g = np.maximum.accumulate(g)
-    lg = np.log(np.maximum(g, 1e-6))
-    rr = np.asarray(roughness, dtype=np.float64)
-    r = np.log(np.clip(rr, 1e-6, None))
-    # the lookups interpolate g linearly in ln(cone): invert exactly that
-    c = np.exp(np.interp(rr, g + np.arange(len(g)) * 1e-9, np.log(cones)))
-    # extrapolate proportionally beyond the table (cone ∝ roughness for narrow lobes)
-    lo = r < lg[0]
-    c = np.where(lo, cones[0] * np.exp(r - lg[0]), c)
-    hi = r > lg[-1]
-    return np.clip(np.where(hi, cones[-1], c), K.CONE_MIN_DEGREES, K.CONE_MAX_DEGREES)
+    shape, (g,) = _flat(roughness)
+    out = np.empty(g.size)
+    _nb_cones_for_roughness(_family_buffer(family), g, out)
+    return out.reshape(shape)
 
 
 # ----------------------------------------------------------------------------- Smits side
@@ -1172,6 +1308,8 @@ def collapsed(src):
 
 
 def _collapse(src):
+    if isinstance(src, FitSource):
+        return src.lobes
     if isinstance(src, LobeSet):
         return src.astype(np.float64) if src.dtype != np.float64 else src
     if isinstance(src, SmitsParams):
@@ -1184,6 +1322,8 @@ def _collapse(src):
 
 
 def _stack_of(src):
+    if isinstance(src, FitSource):
+        src = src.src
     if isinstance(src, SmitsParams):
         return Stack([Layer(src)])
     if isinstance(src, Layer):
@@ -1195,39 +1335,128 @@ def _lum(c):
     return np.asarray(c, dtype=np.float64) @ np.asarray(K.LUMINANCE_REC709)
 
 
-def _descriptors(src, lobes=None):
-    """Front reflected lobes of the collapsed source (or of ``lobes``, its collapse made once by the
-    caller), per point."""
-    ls = _collapse(src) if lobes is None else _collapse(lobes)
+class FitSource:
+    """A Smits source prepared once for several fits (:func:`prepare`).
+
+    Holds the source, its float64 collapse ``lobes`` and, made on first use and then shared by
+    every fit of it, the collapse's front reflected lobes packed for the compiled fits
+    (:attr:`desc`) and the stack's presence-weighted scalars (:attr:`sc`)."""
+
+    def __init__(self, src, lobes=None):
+        self.src = src
+        self.lobes = _collapse(src if lobes is None else lobes)
+        self.P = self.lobes.n_points
+        self._desc = None
+        self._sc = None
+
+    @property
+    def desc(self):
+        if self._desc is None:
+            self._desc = _descriptors(self.lobes)
+        return self._desc
+
+    @property
+    def sc(self):
+        if self._sc is None:
+            self._sc = _stack_scalars(self.src, self.P)
+        return self._sc
+
+
+def prepare(src, lobes=None):
+    """``src`` (Stack / SmitsParams / LobeSet; ``lobes``: its float64 collapse when the caller has it,
+    :func:`collapsed`) prepared once for several fits: pass the returned :class:`FitSource` as the
+    source of :func:`smits_to_preview`, :func:`smits_to_openpbr`, :func:`smits_to_standard_surface`
+    and :func:`smits_to_single_layer` (a bake fits every target of one block of texels). A
+    FitSource comes back as it is (``lobes`` is then not read)."""
+    return src if isinstance(src, FitSource) else FitSource(src, lobes)
+
+
+def _descriptors(ls):
+    """Front reflected lobes of the collapsed source ``ls``, per point: the diffuse's colors ``D``
+    and the highlights packed for the compiled fits (``Hp``/``Hq`` (n, P, 3) C⊥/C∥, ``Hc`` (n, P)
+    cone degrees, ``He`` (n, P) energy, ``Hi``/``Hf`` (n, P) the cones' cells on the tables' ln-cone
+    axis, ``order`` the highlights by mean cone, sharpest first)."""
     P = ls.n_points
     z3 = np.zeros((P, 3))
+    lobes = ls.lobes
 
     def bc(x, shape):
         return np.ascontiguousarray(np.broadcast_to(np.asarray(x, dtype=np.float64), shape))
 
-    d = ls.lobes.get(LY.DIFFUSE)
+    d = lobes.get(LY.DIFFUSE)
     D = (bc(d.cperp, (P, 3)), bc(d.cpar, (P, 3))) if d is not None else (z3, z3)
-    hl = []
+    slots = [s for s in LY.SPECULAR + LY.REFLECTION if s in lobes]
+    n = len(slots)
+    Hp, Hq = np.empty((n, P, 3)), np.empty((n, P, 3))
+    Hc, He = np.empty((n, P)), np.empty((n, P))
     aniso = np.zeros(P, dtype=bool)
-    for slot in LY.SPECULAR + LY.REFLECTION:
-        lobe = ls.lobes.get(slot)
-        if lobe is None:
-            continue
+    for h, slot in enumerate(slots):
+        lobe = lobes[slot]
         pt, pb = bc(lobe.p_t, (P,)), bc(lobe.p_b, (P,))
         aniso |= np.abs(np.log(pt / pb)) > 1e-6
-        cone = K.exponent_to_cone(np.sqrt(pt * pb))
-        cat = "S" if slot in LY.SPECULAR else "R"
-        en = np.broadcast_to(lobe_energy(lobe, cat), (P,))
-        hl.append(dict(cperp=bc(lobe.cperp, (P, 3)), cpar=bc(lobe.cpar, (P, 3)), cone=bc(cone, (P,)),
-                       energy=np.array(en, dtype=np.float64),
-                       normal=bc(lobe.normal, (P, 3))))
+        Hc[h] = K.exponent_to_cone(np.sqrt(pt * pb))
+        Hp[h] = lobe.cperp
+        Hq[h] = lobe.cpar
+        He[h] = lobe_energy(lobe, "S" if slot in LY.SPECULAR else "R")
+    order = np.array(sorted(range(n), key=lambda i: float(np.mean(Hc[i]))), dtype=np.int64)
+    Hi, Hf = np.empty((n, P), np.int64), np.empty((n, P))
+    _nb_cone_cells(_family_buffer("mx"), Hc, Hi, Hf)
     trans = np.zeros((P, 3))
     for slot in (LY.TRANSMITTED_DIFFUSE,) + LY.TRANSMITTED_SPECULAR + LY.REFRACTION:
-        lobe = ls.lobes.get(slot)
+        lobe = lobes.get(slot)
         if lobe is not None:
             trans += bc(lobe.cperp + (lobe.cpar - lobe.cperp) / 21.0, (P, 3))
-    return dict(P=P, D=D, H=hl, aniso=aniso, trans=trans, lobeset=ls,
+    return dict(P=P, D=D, Hp=Hp, Hq=Hq, Hc=Hc, He=He, Hi=Hi, Hf=Hf, order=order, aniso=aniso, trans=trans, lobeset=ls,
                 emission=bc(ls.emission, (P, 3)), opacity=bc(ls.opacity, (P,)))
+
+
+def _layer_rows(x, P, dtype, color=False):
+    """A layer input as contiguous rows, one (a constant) or one per point of P (see :func:`_at`)."""
+    a = np.ascontiguousarray(np.asarray(x, dtype=dtype).reshape((-1, 3) if color else -1))
+    if a.shape[0] not in (1, P):
+        raise SmitsError(f"src: a layer input over {a.shape[0]} points does not match the lobes' {P}")
+    return a
+
+
+@_nb.njit(**_NJF)
+def _at(x, p):
+    """Row ``p`` of a layer input held as one row (a constant) or one per point."""
+    return p if x.shape[0] > 1 else 0
+
+
+@_nb.njit(**_NJF)
+def _tinted(x, p):
+    """A chromatic tint the targets cannot hold: a channel more than 0.05 off the mean."""
+    i = _at(x, p)
+    c0, c1, c2 = x[i, 0], x[i, 1], x[i, 2]
+    mean = (c0 + c1 + c2) / 3
+    return max(max(abs(c0 - mean), abs(c1 - mean)), abs(c2 - mean)) > 0.05
+
+
+@_nb.njit(**_NJF)
+def _nb_over_scalars(first, a, metallic, transmission, tcol, thin, st, rt, m, t, tc, thin_out, tint):
+    """One layer's share of :func:`_stack_scalars` (in place, per point): the presence-weighted
+    metallic ``m``, transmission ``t`` and transmission color ``tc``, whether it is a thin
+    transmitter and whether its tints are chromatic."""
+    for p in range(m.shape[0]):
+        ap, mp = a[_at(a, p)], metallic[_at(metallic, p)]
+        m[p] = mp if first else ap * mp + (1 - ap) * m[p]
+        tt = transmission[_at(transmission, p)] * (1 - mp)
+        t[p] = ap * tt + (1 - ap) * t[p]
+        i = _at(tcol, p)
+        for c in range(3):
+            tc[p, c] = ap * tcol[i, c] + (1 - ap) * tc[p, c]
+        thin_out[p] = thin_out[p] or (thin[_at(thin, p)] and tt > 0)
+        tint[p] = tint[p] or _tinted(st, p) or _tinted(rt, p)
+
+
+@_nb.njit(**_NJF)
+def _nb_coat_scalars(a, tcol, cc):
+    """A coat layer's share of :func:`_stack_scalars`: its transmission color over the coat color."""
+    for p in range(cc.shape[0]):
+        ap, i = a[_at(a, p)], _at(tcol, p)
+        for c in range(3):
+            cc[p, c] = cc[p, c] * (1 - ap + ap * tcol[i, c])
 
 
 def _stack_scalars(src, P):
@@ -1238,126 +1467,24 @@ def _stack_scalars(src, P):
                diffuse_normal=False, normal=False, coat_color=np.ones((P, 3)), specular_tint=False)
     if st is None:
         return out
-    m = None
-    t = np.zeros(P)
-    tc = np.ones((P, 3))
+    m, tint = np.empty(P), np.zeros(P, bool)
+    f64 = np.float64
     for k, layer in enumerate(st.layers):
-        b = layer.params.broadcast(P)
-        a = np.broadcast_to(layer.presence, (P,)) if k else np.ones(P)
+        prm = layer.params
+        a = _layer_rows(layer.presence if k else 1.0, P, f64)
         if layer.mode == "coat" and k:
-            out["coat_color"] = out["coat_color"] * (1 - a[:, None] + a[:, None] * b["transmission_color"])
+            _nb_coat_scalars(a, _layer_rows(prm.transmission_color, P, f64, True), out["coat_color"])
             continue
-        mm = np.asarray(b["metallic"], dtype=np.float64)
-        m = mm if m is None else a * mm + (1 - a) * m
-        tt = b["transmission"] * (1 - b["metallic"])
-        t = a * tt + (1 - a) * t
-        tc = a[:, None] * b["transmission_color"] + (1 - a[:, None]) * tc
-        out["thin"] = out["thin"] | (np.asarray(b["thin"]) & (tt > 0))
-        # per point: a chromatic tint the targets cannot hold
-        tinted = (np.abs(b["specular_tint"] - b["specular_tint"].mean(1, keepdims=True)).max(1) > 0.05) | \
-            (np.abs(b["reflection_tint"] - b["reflection_tint"].mean(1, keepdims=True)).max(1) > 0.05)
-        out["specular_tint"] = np.logical_or(out["specular_tint"], tinted)
+        _nb_over_scalars(k == 0, a, _layer_rows(prm.metallic, P, f64), _layer_rows(prm.transmission, P, f64),
+                         _layer_rows(prm.transmission_color, P, f64, True), _layer_rows(prm.thin, P, np.bool_),
+                         _layer_rows(prm.specular_tint, P, f64, True), _layer_rows(prm.reflection_tint, P, f64, True),
+                         m, out["transmission"], out["transmission_color"], out["thin"], tint)
         if layer.diffuse_normal is not None:
             out["diffuse_normal"] = True
         if layer.normal is not None and k:
             out["normal"] = True
-    out.update(metallic=m, transmission=t, transmission_color=tc)
+    out.update(metallic=m, specular_tint=tint)
     return out
-
-
-def _achromatic(c, tol=0.08):
-    mx = c.max(1)
-    return (mx - c.min(1)) <= tol * np.maximum(mx, 1e-9)
-
-
-def _merge_group(lobes, family, P):
-    """Merge a list of highlight descriptors into one target lobe: (roughness, gain-applied C⊥, C∥, residual)."""
-    if not lobes:
-        z = np.zeros((P, 3))
-        return np.full(P, 0.5), z, z, np.zeros(P), np.zeros(P)
-    order = sorted(lobes, key=lambda d: float(np.mean(d["cone"])))
-    cur = dict(order[0])
-    res = np.zeros(P)
-    g, k = single_lookup(family, cur["cone"])
-    for nxt in order[1:]:
-        ea, eb = cur["energy"], nxt["energy"]
-        tot = ea + eb
-        sharp_is_a = cur["cone"] <= nxt["cone"]
-        cs = np.where(sharp_is_a, cur["cone"], nxt["cone"])
-        cb = np.where(sharp_is_a, nxt["cone"], cur["cone"])
-        es = np.where(sharp_is_a, ea, eb)
-        share = np.where(tot > 0, es / np.where(tot > 0, tot, 1), 0.5)
-        g, k, r = merge_lookup(family, cs, cb, share)
-        # what merging costs over fitting each lobe alone (a single Smits lobe already leaves the
-        # Gaussian-vs-GGX shape residual, which no slot assignment changes)
-        _, _, r_s = merge_lookup(family, cs, cs, np.ones(P))
-        _, _, r_b = merge_lookup(family, cb, cb, np.ones(P))
-        res = np.maximum(res, r - (share * r_s + (1 - share) * r_b))
-        cperp = cur["cperp"] + nxt["cperp"]
-        cpar = cur["cpar"] + nxt["cpar"]
-        # equivalent single Smits lobe: cone of the same fitted roughness, energy rescaled
-        c_eq = cone_for_roughness(family, g)
-        _, k_eq = single_lookup(family, c_eq)
-        scale = k / np.maximum(k_eq, 1e-9)
-        cur = dict(cperp=cperp * scale[:, None], cpar=cpar * scale[:, None], cone=c_eq, energy=tot * scale)
-        k = k_eq
-    return g, cur["cperp"] * k[:, None], cur["cpar"] * k[:, None], res, cur["energy"]
-
-
-def _assign(desc, family, metal=None):
-    """Split the highlights into (coat group, base group) per the module notes; ``metal`` (P,) bool:
-    points whose layers are metals (presence-weighted metallic ≥ ½), None: unknown."""
-    P = desc["P"]
-    H = desc["H"]
-    if len(H) < 2:
-        return None, H, np.zeros(P, bool)
-    order = sorted(range(len(H)), key=lambda i: float(np.mean(H[i]["cone"])))
-    sharp = H[order[0]]
-    rest = [H[i] for i in order[1:]]
-    _, _, _, res_all, _ = _merge_group(H, family, P)
-    tot = sum(h["energy"] for h in H)
-    split = res_all > COAT_SPLIT
-    if family == "storm":
-        # Storm's NDF ε inflates a sharp lobe, and the base specular cannot scale its F90 (fixed at 1
-        # in the specular workflow) while the clearcoat weight scales the whole lobe: a sharp white
-        # highlight whose fitted F90 (gain·C∥) is far below 1 goes to the clearcoat
-        _, k_s = single_lookup(family, sharp["cone"])
-        split = split | (_lum(k_s[:, None] * sharp["cpar"]) < 0.5 * np.maximum(_lum(sharp["cpar"]), 1e-9))
-    # the merge tables measure the cost of merging lobe shapes; two highlights with different Fresnel
-    # curves cannot share one target lobe whatever their cones: a sharp dielectric-like lobe goes to
-    # the coat over a colored metal highlight, or over a base reflecting under a quarter of its
-    # C⊥/C∥ at normal incidence (a dielectric under a coat of about its own IOR)
-    r_s = _lum(sharp["cperp"]) / np.maximum(_lum(sharp["cpar"]), 1e-12)
-    r_b = _lum(sum(h["cperp"] for h in rest)) / np.maximum(_lum(sum(h["cpar"] for h in rest)), 1e-12)
-    over_metal = ~_achromatic(sum(h["cperp"] for h in rest)) & (r_b >= 0.25)
-    if metal is not None:
-        over_metal = over_metal & np.broadcast_to(metal, (P,))
-    split = split | ((r_s <= 0.25) & (over_metal | (r_b < 0.25 * r_s)))
-    # (per point: a slot without energy at this point is no second highlight)
-    ok = (_achromatic(sharp["cperp"]) & _achromatic(sharp["cpar"]) & split
-          & (sharp["energy"] > 0.02 * tot) & (tot - sharp["energy"] > 1e-3 * tot))
-    return sharp, rest, ok
-
-
-def _where_lobe(mask, a, b):
-    return (np.where(mask, a[0], b[0]), np.where(mask[:, None], a[1], b[1]), np.where(mask[:, None], a[2], b[2]))
-
-
-def _highlights(desc, family, metal=None):
-    """Per point: base lobe (g, F0, F90), coat lobe (g, F0, F90, use), merge residual."""
-    P = desc["P"]
-    sharp, rest, use = _assign(desc, family, metal)
-    gA, pA, qA, rA, _ = _merge_group(desc["H"], family, P)
-    if sharp is None or not np.any(use):
-        z = np.zeros((P, 3))
-        return (gA, pA, qA), (np.full(P, 0.01), z, z), np.zeros(P, bool), rA
-    gB, pB, qB, rB, _ = _merge_group(rest, family, P)
-    gc, kc = single_lookup(family, sharp["cone"])
-    coat = (gc, sharp["cperp"] * kc[:, None], sharp["cpar"] * kc[:, None])
-    base = _where_lobe(use, (gB, pB, qB), (gA, pA, qA))
-    z = np.zeros((P, 3))
-    coat = _where_lobe(use, coat, (np.full(P, 0.01), z, z))
-    return base, coat, use, np.where(use, rB, rA)
 
 
 def _common_dropped(desc, sc, dropped, has_transmission=False, has_thin=False):
@@ -1394,9 +1521,23 @@ class _Dropped:
 _ET, _ET2 = 1.0 / 21.0, 1.0 / 66.0
 
 
-def _schlick_fit_error(a, b, a2, b2):
-    da, db = a - a2, b - b2
-    return da * da * (1 - 2 * _ET + _ET2) + 2 * da * db * (_ET - _ET2) + db * db * _ET2
+def _metal_hint(sc, P):
+    """The stack's metal decision per point for the compiled fits: 1 metal (presence-weighted
+    metallic ≥ ½), 0 not, −1 unknown (a bare LobeSet)."""
+    if sc["metallic"] is None:
+        return np.full(P, -1, dtype=np.int8)
+    return np.ascontiguousarray(np.broadcast_to(np.asarray(sc["metallic"]) >= 0.5, (P,)), dtype=np.int8)
+
+
+def _hl_scratch(desc):
+    """Per-highlight scratch of the compiled fits, the single-lobe lookups (allocated here: the
+    kernels hold their arrays as views without reference counts)."""
+    return np.empty((max(desc["Hc"].shape[0], 1), 3))
+
+
+#: Per-point dropped-feature columns of the compiled fits
+_PREVIEW_FLAGS = ("fresnel_grazing", "diffuse_under_metal", "highlight_lobes", "clearcoat_fresnel", "fresnel_chroma")
+_MX_FLAGS = ("diffuse_under_metal", "highlight_lobes")
 
 
 def smits_to_preview(src, exact=True, masks=False, lobes=None):
@@ -1404,64 +1545,35 @@ def smits_to_preview(src, exact=True, masks=False, lobes=None):
 
     ``exact``: fit Storm's shader (default) or the textbook model (family ``ggx``). ``lobes``: the
     float64 collapse of ``src`` (:func:`collapsed`) when the caller fits one source to several
-    targets and collapses it once.
+    targets and collapses it once; ``src`` may be a :class:`FitSource` (:func:`prepare`).
     """
     family = "storm" if exact else "ggx"
-    desc = _descriptors(src, lobes)
-    P = desc["P"]
-    sc = _stack_scalars(src, P)
-    dropped = _Dropped()
-    (g, f0, f90), (gc, cf0, cf90), use_coat, res = _highlights(desc, family)
-    T = load_tables()
-    a1, a2 = T[f"preview_diffuse_{family}"]
+    fs = prepare(src, lobes)
+    desc, sc, P = fs.desc, fs.sc, fs.P
+    a1, a2 = (float(x) for x in load_tables()[f"preview_diffuse_{family}"])
+    dc, f0c = np.empty((P, 3)), np.empty((P, 3))
+    sv = np.empty((P, 5))
+    flags = np.empty((P, len(_PREVIEW_FLAGS)), dtype=np.bool_)
     Dp, Dq = desc["D"]
-    f0c = np.clip(f0, 0.0, 1.0)
-    dc_spec = np.clip((a1 * Dp + a2 * Dq) / np.maximum(1.0 - f0c, 0.01), 0.0, None)
-    # metallic workflow (F0 = F90 = diffuseColor, no diffuse) where it fits better; for a metal-like
-    # highlight the Smits Lambertian part (a rough metal's r share) merges into the specular lobe
-    metal_like = _lum(f0) > 0.25 * _lum(f90)
-    gL, f0L, f90L, merged = _lambert_merge(family, g, f0, f90, np.where(metal_like[:, None], Dq, 0.0))
-    dq_left = np.where(merged[:, None], 0.0, Dq)
-    err_spec = _lum(_schlick_fit_error(f0, f90, f0c, np.ones_like(f90)))
-    metal_dc = np.clip(f0L * (1 - _ET) + f90L * _ET, 0.0, 1.0)
-    err_metal = _lum(_schlick_fit_error(f0L, f90L, metal_dc, metal_dc)) + _lum(a1 * Dp + a2 * dq_left) ** 2
-    metal_wf = err_metal < err_spec
-    g = np.where(metal_wf, gL, g)
-    dc = np.where(metal_wf[:, None], metal_dc, dc_spec)
-    # clearcoat: weight scales the whole lobe, ior gives its F0 (in the specular workflow ior only
-    # affects the clearcoat; in the metallic workflow at metallic = 1 it does not matter)
-    cc = np.clip(_lum(cf90), 0.0, 1.0)
-    ratio = np.clip(_lum(cf0) / np.maximum(_lum(cf90), 1e-9), 0.0, 0.95)
-    sq = np.sqrt(ratio)
-    ior = np.where(use_coat & (cc > 0), (1 + sq) / np.maximum(1 - sq, 1e-3), 1.5)
-    ior = np.where(metal_wf | use_coat, ior, 1.5)
-    # ior also sets the metallic workflow's dielectric F0: irrelevant at metallic 1
+    _nb_preview_fit(_family_buffer(family), bool(exact), _lum_weights(), a1, a2, desc["Hp"], desc["Hq"], desc["Hc"],
+                    desc["He"], desc["Hi"], desc["Hf"], desc["order"], Dp, Dq, _hl_scratch(desc), dc, f0c, sv, flags)
+    metal_wf = sv[:, 0] > 0.5
     out = PreviewSurfaceParams(
         diffuse_color=dc, use_specular_workflow=(~metal_wf).astype(int), specular_color=f0c,
-        metallic=metal_wf.astype(np.float64), roughness=np.clip(g, 0.0, 1.0),
-        clearcoat=np.where(use_coat, cc, 0.0), clearcoat_roughness=np.clip(np.where(use_coat, gc, 0.01), 0, 1),
-        ior=np.maximum(ior, 1.0001), emissive_color=desc["emission"], opacity=np.clip(desc["opacity"], 0, 1),
+        metallic=sv[:, 0].copy(), roughness=sv[:, 1].copy(), clearcoat=sv[:, 2].copy(),
+        clearcoat_roughness=sv[:, 3].copy(), ior=sv[:, 4].copy(), emissive_color=desc["emission"],
+        opacity=np.clip(desc["opacity"], 0, 1),
         opacity_mode="presence" if np.any(desc["opacity"] < 1) else "transparent")
+    dropped = _Dropped()
     _common_dropped(desc, sc, dropped)
-    hl_energy = _lum(f0 * (1 - _ET) + f90 * _ET)
-    dropped.flag("fresnel_grazing", (~metal_wf) & (np.abs(_lum(f90) - 1.0) > 0.25) & (hl_energy > 0.01))
-    dropped.flag("fresnel_grazing", metal_wf & (_lum(f90 - f0) > 0.1))
-    dropped.flag("diffuse_under_metal", metal_wf & (_lum(a1 * Dp + a2 * dq_left) > 0.02))
-    dropped.flag("highlight_lobes", res > COAT_SPLIT)
-    dropped.flag("clearcoat_fresnel", use_coat & ~_achromatic(cf0))
+    for j, name in enumerate(_PREVIEW_FLAGS):
+        dropped.flag(name, flags[:, j])
     dropped.flag("coat_tint", np.abs(sc["coat_color"] - 1).max(-1) > 0.02)
-    dropped.flag("fresnel_chroma", ~metal_wf & ~_achromatic(f90, 0.15) & (hl_energy > 0.01))
     return out, (dropped.masks if masks else dropped.names())
 
 
-def _avg_one_minus(E_fn, n=16):
-    x, w = np.polynomial.legendre.leggauss(n)
-    mu = 0.5 * (x + 1)
-    w = 0.5 * w
-    return mu, w
-
-
-_GLMU, _GLW = _avg_one_minus(None)
+_GLMU, _GLW = np.polynomial.legendre.leggauss(16)
+_GLMU, _GLW = 0.5 * (_GLMU + 1), 0.5 * _GLW
 # diffuse basis moments: Smits diffuse ⊥ part ∝ g(μo)g(μi)μi/π, ∥ part ∝ μi/π, target ∝ t(μo)μi/π;
 # with the azimuth integral done, <u, v> = ∫∫ u v dμi dμo over 2π μi-weighted ... (plain L2)
 _G = 1 - (1 - _GLMU) ** 5
@@ -1469,16 +1581,30 @@ _I_GG = np.sum(_GLW * _G * _GLMU ** 2)   # ∫ g(μ) μ² dμ
 _I_G1 = np.sum(_GLW * _GLMU ** 2)
 
 
+@lru_cache(maxsize=1)
+def _mu_tables():
+    """What the compiled coat / diffuse terms read: the dielectric albedo table, the GL view cosines
+    with their weights and moments (rows μ, w, g(μ) = 1 − (1 − μ)⁵, μ·g, μ·(1 − g)), the albedo
+    average over roughness (axis, values) and the diffuse basis moments (∫gμ², ∫μ²)."""
+    q = np.ascontiguousarray(np.stack([_GLMU, _GLW, _G, _GLMU * _G, _GLMU * (1 - _G)]))
+    return mf._tables(), q, mf._R, mf._avg_table(), (float(_I_GG), float(_I_G1))
+
+
+@lru_cache(maxsize=1)
+def _lum_weights():
+    return tuple(float(x) for x in K.LUMINANCE_REC709)
+
+
 def _coat_pair_moments(coat_t, cw, gc, coat_ior):
     """(T(1), A, B) per point for a coat that passes T(μ) = 1 − cw·E_c(μ) of the light below:
     T at normal incidence and the moments A = ∫2μ(1 − (1−μ)⁵)T dμ, B = ∫2μ(1−μ)⁵T dμ that give the
     cosine-weighted mean of a Schlick pair seen through the coat, F0·A + F90·B."""
+    coat_t = np.ascontiguousarray(coat_t, dtype=np.float64)
     P = coat_t.shape[0]
-    e1 = mf.diel_albedo_nodes(np.ones(1), np.broadcast_to(np.clip(gc, 0, 1), (P,)), np.broadcast_to(coat_ior, (P,)))
-    t1 = 1 - np.broadcast_to(cw, (P,)) * e1[:, 0]
-    A = 2 * (coat_t * (_GLMU * _G)) @ _GLW
-    B = 2 * (coat_t * (_GLMU * (1 - _G))) @ _GLW
-    return t1, A, B
+    out = np.empty((P, 3))
+    _nb_coat_moments_points(*_mu_tables(), coat_t, *(np.ascontiguousarray(np.broadcast_to(np.asarray(x, np.float64), (P,)))
+                                                   for x in (cw, gc, coat_ior)), out)
+    return out[:, 0], out[:, 1], out[:, 2]
 
 
 def _through_coat(f0, f90, mom):
@@ -1486,7 +1612,8 @@ def _through_coat(f0, f90, mom):
     the same cosine-weighted mean, F0'(1 − 1/21) + F90'/21 = F0·A + F90·B (see
     :func:`_coat_pair_moments`). A coat reflects most at grazing, so it takes more of the base's
     grazing reflection than of its normal one; a constant factor (its mean transmission) would
-    leave a coated base too bright at grazing."""
+    leave a coated base too bright at grazing. (The forward fit applies the inverse, in
+    :func:`_nb_mx_fit`.)"""
     t1, A, B = mom
     mean = f0 * A[:, None] + f90 * B[:, None]
     f0p = f0 * t1[:, None]
@@ -1496,40 +1623,13 @@ def _through_coat(f0, f90, mom):
     return np.where(neg, mean * (21.0 / 20.0), f0p), np.where(neg, 0.0, f90p)
 
 
-def _under_coat(f0p, f90p, mom):
-    """Inverse of :func:`_through_coat` (F90 ≥ 0)."""
-    t1, A, B = mom
-    f0 = f0p / np.maximum(t1, 1e-6)[:, None]
-    mean = f0p * (20.0 / 21.0) + f90p / 21.0
-    f90 = np.maximum((mean - f0 * A[:, None]) / np.maximum(B, 1e-9)[:, None], 0.0)
-    return f0, f90
-
-
 def _diffuse_coeffs(tmu):
     """Linear map (a⊥, a∥) of the Smits diffuse (C⊥, C∥) to a target diffuse whose shape is
     t(μo)·μi/π (t per point on the GL μo nodes), by L2 projection: (P,), (P,)."""
-    num1 = (tmu * _G) @ _GLW * _I_GG
-    num2 = tmu @ _GLW * _I_G1
-    den = (tmu * tmu) @ _GLW * _I_G1
-    return num1 / den, num2 / den
-
-
-def _invert_monotone(fn, target, lo, hi, iters=40):
-    a = np.full_like(target, lo, dtype=np.float64)
-    b = np.full_like(target, hi, dtype=np.float64)
-    for _ in range(iters):
-        m = 0.5 * (a + b)
-        up = fn(m) < target
-        a = np.where(up, m, a)
-        b = np.where(up, b, m)
-    return 0.5 * (a + b)
-
-
-def _metal_share(desc, sc, f0, f90):
-    m = sc["metallic"]
-    if m is None:
-        m = np.clip((_lum(f0) / np.maximum(_lum(f90), 1e-9) - 0.1) / 0.4, 0, 1)
-    return np.clip(m, 0.0, 1.0)
+    tmu = np.ascontiguousarray(tmu, dtype=np.float64)
+    out = np.empty((tmu.shape[0], 2))
+    _nb_diffuse_coeffs_points(*_mu_tables(), tmu, out)
+    return out[:, 0], out[:, 1]
 
 
 def _ms_scale(f0, f90, g, forward):
@@ -1537,126 +1637,55 @@ def _ms_scale(f0, f90, g, forward):
     E the white single-scattering albedo average at roughness g and F the Schlick average,
     the total is F'·E + F'²E(1−E)/(1 − F'(1−E)); matching F·E gives F' = F/(1 + F(1−E))
     (``forward``), and F = F'/(1 − F'(1−E)) back."""
-    E = mf.ggx_albedo_avg(np.clip(np.asarray(g, dtype=np.float64), 0, 1))[:, None]
-    fa = np.clip(f0 * (1 - _ET) + f90 * _ET, 0, None)
-    if forward:
-        fb = fa / (1 + fa * (1 - E))
-    else:
-        fb = fa / np.maximum(1 - np.minimum(fa, 1) * (1 - E), 1e-6)
-    return np.where(fa > 1e-9, fb / np.maximum(fa, 1e-12), 1.0)
+    f0 = np.ascontiguousarray(f0, dtype=np.float64)
+    P = f0.shape[0]
+    out = np.empty((P, 3))
+    _nb_ms_scale_points(*_mu_tables(), f0, np.ascontiguousarray(np.broadcast_to(f90, (P, 3)), dtype=np.float64),
+                        np.ascontiguousarray(np.broadcast_to(np.asarray(g, np.float64), (P,))), bool(forward), out)
+    return out
 
 
 def _mx_fit(src, model_name, lobes=None):
-    """Shared OpenPBR / Standard Surface fit: a dict of target fields and the dropped set."""
-    desc = _descriptors(src, lobes)
-    P = desc["P"]
-    sc = _stack_scalars(src, P)
-    dropped = _Dropped()
-    metal_hint = None if sc["metallic"] is None else np.asarray(sc["metallic"]) >= 0.5
-    (g, f0, f90), (gc, cf0, cf90), use_coat, res = _highlights(desc, "mx", metal_hint)
-    m = _metal_share(desc, sc, f0, f90)
+    """Shared OpenPBR / Standard Surface fit: the prepared source, a dict of target fields and the
+    dropped set."""
+    fs = prepare(src, lobes)
+    desc, sc, P = fs.desc, fs.sc, fs.P
     Dp, Dq = desc["D"]
-    # a metal target has no diffuse: a metal-like highlight takes the Smits Lambertian part along
-    lamw = (m >= 0.5)
-    gL, f0L, f90L, merged = _lambert_merge("mx", g, f0, f90, np.where(lamw[:, None], Dq, 0.0))
-    g, f0, f90 = gL, f0L, f90L
-    Dq = np.where(merged[:, None], 0.0, Dq)
-    # OpenPBR / Standard Surface metals add Kulla–Conty multiple scattering to the fitted
-    # single-scattering lobe: take that energy back out of the Fresnel colors
-    msk = _ms_scale(f0, f90, g, forward=True)
-    msk = np.where((m >= 0.5)[:, None], msk, 1.0)
-    f0, f90 = f0 * msk, f90 * msk
-    cw = np.where(use_coat, np.clip(_lum(cf90), 0, 1), 0.0)
-    cratio = np.clip(_lum(cf0) / np.maximum(_lum(cf90), 1e-9), 1e-4, 0.9)
-    coat_ior = np.where(use_coat, mf.f0_to_ior(cratio), 1.5)
-    gc = np.where(use_coat, gc, 0.1)
-    # the coat takes 1 − cw·E_c(μo) from everything below: undo its average on the base colors
-    Ec = mf.diel_albedo_nodes(_GLMU, np.broadcast_to(np.clip(gc, 0, 1), (P,)), coat_ior)
-    coat_t = 1 - cw[:, None] * Ec  # (P, nmu)
-    f0, f90 = _under_coat(f0, f90, _coat_pair_moments(coat_t, cw, gc, coat_ior))
-    # highlight: metal share m with base F0 = C⊥/C∥ and weight from C∥; dielectric share with ior
-    hl_ratio = f0 / np.maximum(f90, 1e-9)
-    sw_lum = _lum(f90)
-    metal_color = np.clip(hl_ratio, 0, 1)
-    diel_ratio = np.clip(_lum(f0) / np.maximum(_lum(f90), 1e-9), 1e-4, 0.9)
-    eta_d = mf.f0_to_ior(np.where(m >= 0.5, 0.04, diel_ratio))
-    rough = np.clip(g, 0.0, 1.0)
-    # diffuse under the dielectric specular (albedo scaling 1 − w·E(μo)) and the coat
-    E = mf.diel_albedo_nodes(_GLMU, np.broadcast_to(rough, (P,)), eta_d)
-    spec_w = np.clip(np.where(m >= 0.5, 1.0, _lum(f90)), 0, 1) if model_name == "ss" else 1.0
-    tmu = (1 - np.asarray(spec_w)[..., None] * E if model_name == "ss" else 1 - E) * coat_t
-    a1, a2 = _diffuse_coeffs(tmu)
-    diff = np.clip(a1[:, None] * Dp + a2[:, None] * Dq, 0, None)
-    one_m = np.maximum((1 - m) * (1 - np.clip(sc["transmission"], 0, 0.999)), 1e-6)
-    diel_color = np.clip(diff / one_m[:, None], 0, 1)
-    if model_name == "ss":
-        metal_color = np.clip(f0, 0, 1)
-    if model_name == "openpbr":
-        # OpenPBR's metal: specular_weight × F82-tint Schlick (F0 = base_color, F(1/7) = tint ×
-        # Schlick(1/7), F90 = 1). Match F90 = sw, F0 = sw·base_color and the Smits Schlick at μ̄ = 1/7
-        # (Hoffman's definition of the tint)
-        tb = (6.0 / 7.0) ** 5
-        # F90 = specular_weight ≥ F0 = specular_weight·base_color: a base highlight darker at grazing
-        # than at normal incidence (a metal under a coat, whose collapse already took the coat's
-        # grazing reflection out of C∥) keeps its F0 and gets the drop through the F82 tint
-        msw = np.clip(np.maximum(f90.max(1), f0.max(1)), 1e-6, None)
-        mf0 = np.clip(f0 / msw[:, None], 0, 1)
-        want = f0 + (f90 - f0) * tb
-        mtint = np.clip(want / np.maximum(msw[:, None] * (mf0 + (1 - mf0) * tb), 1e-9), 0, 1)
-        metal_color = mf0
-    em = m * _lum(f0 * (1 - _ET) + f90 * _ET)
-    ed = (1 - m) * _lum(diff)
-    wm = em / np.maximum(em + ed, 1e-12)
-    wm = np.where(m >= 1 - 1e-9, 1.0, np.where(m <= 1e-9, 0.0, wm))
-    base_color = wm[:, None] * metal_color + (1 - wm[:, None]) * diel_color
-    dropped.flag("diffuse_under_metal", (m > 0.01) & (m < 0.99) & (np.abs(metal_color - diel_color).max(1) > 0.1) & (ed > 0.01))
-    spec_color = np.where((m >= 0.5)[:, None], np.clip(f90 / np.maximum(f90.max(1, keepdims=True), 1e-9), 0, 1),
-                          np.clip(f90, 0, 1))
-    if model_name == "openpbr":
-        spec_color = np.where((m >= 0.5)[:, None], mtint, spec_color)
-    out = dict(m=m, base_color=base_color, rough=rough, eta=eta_d, sw=np.where(m >= 0.5, sw_lum / np.maximum(m, 1e-6)
-               * 0 + sw_lum, 1.0), spec_color=spec_color, cw=cw, coat_ior=coat_ior, gc=np.clip(gc, 0, 1), f90=f90,
-               f0=f0, use_coat=use_coat)
+    c3 = lambda: np.empty((P, 3))  # noqa: E731
+    base_color, spec_color, f0, f90 = c3(), c3(), c3(), c3()
+    sv = np.empty((P, 9))
+    flags = np.empty((P, len(_MX_FLAGS)), dtype=np.bool_)
+    metallic = sc["metallic"]
+    m_in = np.zeros(P) if metallic is None else np.ascontiguousarray(np.broadcast_to(metallic, (P,)), dtype=np.float64)
+    _nb_mx_fit(_family_buffer("mx"), *_mu_tables(), _lum_weights(), {"openpbr": 0, "ss": 1}.get(model_name, 2),
+               desc["Hp"], desc["Hq"], desc["Hc"], desc["He"], desc["Hi"], desc["Hf"], desc["order"], Dp, Dq,
+               _metal_hint(sc, P), m_in,
+               np.ascontiguousarray(np.broadcast_to(sc["transmission"], (P,)), dtype=np.float64),
+               _hl_scratch(desc), np.empty((6, _GLMU.size)), base_color, spec_color, f0, f90, sv, flags)
+    out = dict(m=sv[:, 0], base_color=base_color, rough=sv[:, 1], eta=sv[:, 2], spec_color=spec_color, cw=sv[:, 3],
+               coat_ior=sv[:, 4], gc=sv[:, 5], f90=f90, f0=f0, use_coat=sv[:, 6] > 0.5, spec_roughness=sv[:, 7],
+               spec_ior=sv[:, 8])
+    dropped = _Dropped()
+    for j, name in enumerate(_MX_FLAGS):
+        dropped.flag(name, flags[:, j])
     _common_dropped(desc, sc, dropped, has_transmission=True, has_thin=True)
-    dropped.flag("highlight_lobes", res > COAT_SPLIT)
     if model_name == "none":
         dropped.flag("coat_tint", np.abs(sc["coat_color"] - 1).max(-1) > 0.02)
     return desc, sc, out, dropped
 
 
 def smits_to_openpbr(src, masks=False, lobes=None):
-    """Fitted OpenPBR Surface parameters (N points) and the dropped features."""
+    """Fitted OpenPBR Surface parameters (N points) and the dropped features (``lobes``, a
+    :class:`FitSource` ``src``: as :func:`smits_to_preview`)."""
     desc, sc, q, dropped = _mx_fit(src, "openpbr", lobes)
-    P = desc["P"]
-    cw = q["cw"]
-    # base roughness widened by the coat: r_eff = mix(r, (2 rc⁴ + r⁴)^¼, cw) → invert
-    # (both inversions only where there is a coat)
-    on = np.flatnonzero(cw > 0)
-    rc = q["gc"]
-    rco, cwo = np.broadcast_to(rc, (P,))[on], cw[on]
-    r_eff = np.broadcast_to(q["rough"], (P,))
-    widen = lambda r: r + (np.minimum(1, 2 * rco ** 4 + r ** 4) ** 0.25 - r) * cwo  # noqa: E731
-    rs = np.array(r_eff, dtype=np.float64)
-    rs[on] = _invert_monotone(widen, r_eff[on], 0.0, 1.0)
-    # specular IOR is made relative to the coat: η = mix(s, max(s/c, c/s), cw) → invert for s
-    c = np.broadcast_to(q["coat_ior"], (P,))[on]
-    rel = lambda s: s + (np.maximum(s / c, c / s) - s) * cwo  # noqa: E731
-    target_eta = np.maximum(np.broadcast_to(q["eta"], (P,)), 1.0001)
-    s_ior = np.array(target_eta, dtype=np.float64)
-    s_ior[on] = _invert_monotone(rel, target_eta[on], np.maximum(c, 1.0001), 6.0)
-    # a full coat sees only max(s/c, c/s): s = c/η below the coat's IOR gives the same surface;
-    # take whichever of the two lies nearer the usual 1.5
-    full = cwo >= 1 - 1e-9
-    low = c / target_eta[on]
-    pick = full & (low >= 1.0001) & (np.abs(low - 1.5) < np.abs(s_ior[on] - 1.5))
-    s_ior[on] = np.where(pick, low, s_ior[on])
     metal = q["m"] >= 0.5
     out = OpenPBRParams(
         base_weight=1.0, base_color=np.clip(q["base_color"], 0, 1), base_metalness=q["m"],
         specular_weight=np.where(metal, np.clip(np.maximum(q["f90"].max(1), q["f0"].max(1)), 0, None), 1.0),
-        specular_color=q["spec_color"], specular_roughness=np.clip(rs, 0, 1), specular_ior=s_ior,
-        transmission_weight=np.clip(sc["transmission"], 0, 1), transmission_color=np.clip(sc["transmission_color"], 0, 1),
-        coat_weight=cw, coat_color=np.clip(sc["coat_color"], 0, 1), coat_roughness=rc, coat_ior=q["coat_ior"],
+        specular_color=q["spec_color"], specular_roughness=np.clip(q["spec_roughness"], 0, 1),
+        specular_ior=q["spec_ior"], transmission_weight=np.clip(sc["transmission"], 0, 1),
+        transmission_color=np.clip(sc["transmission_color"], 0, 1), coat_weight=q["cw"],
+        coat_color=np.clip(sc["coat_color"], 0, 1), coat_roughness=q["gc"], coat_ior=q["coat_ior"],
         coat_darkening=0.0, emission_luminance=np.where(desc["emission"].max(1) > 0, 1.0, 0.0),
         emission_color=desc["emission"], geometry_opacity=np.clip(desc["opacity"], 0, 1),
         geometry_thin_walled=sc["thin"])
@@ -1679,6 +1708,656 @@ def smits_to_standard_surface(src, masks=False, lobes=None):
         emission=np.where(desc["emission"].max(1) > 0, 1.0, 0.0), emission_color=desc["emission"],
         opacity=np.repeat(np.clip(desc["opacity"], 0, 1)[:, None], 3, 1), thin_walled=sc["thin"])
     return out, (dropped.masks if masks else dropped.names())
+
+
+# ----------------------------------------------------------------------------- compiled forward fits
+#
+# The forward fits run per point in the kernels below, one pass over the points per fit, with the
+# numbers of the numpy implementation they replaced (tests/test_fit.py::
+# test_compiled_fits_reproduce_the_numpy_reference); the numpy functions that remain
+# (merge_lookup, lambert_lookup, cone_for_roughness, _ms_scale, _coat_pair_moments,
+# _diffuse_coeffs, for the inverse fits) call the same per-point functions. Colors are 3-tuples,
+# ``L`` the luminance weights, ``fb`` a family's table buffer (_family_buffer); ``ET, q, R, A, ii``
+# the albedo tables and view-cosine quadrature (_mu_tables). The kernels hold their arrays as
+# views without reference counts (_unmanaged) and are compiled with numpy's division semantics
+# (_NJF): otherwise every call of a small per-point function costs atomic reference counting and
+# exception paths, several times the arithmetic.
+
+
+_TB82 = (6.0 / 7.0) ** 5          # Schlick's (1 − μ̄)⁵ at OpenPBR's F82 angle μ̄ = 1/7
+_K2021 = (20.0 / 21.0) ** 2       # weight of the Smits diffuse's C⊥ in its mean color (one-layer fit)
+
+
+@_nb.njit(**_NJF)
+def _row3(a, p):
+    return (a[p, 0], a[p, 1], a[p, 2])
+
+
+@_nb.njit(**_NJF)
+def _hl3(a, h, p):
+    return (a[h, p, 0], a[h, p, 1], a[h, p, 2])
+
+
+@_nb.njit(**_NJF)
+def _put3(a, p, v):
+    a[p, 0], a[p, 1], a[p, 2] = v[0], v[1], v[2]
+
+
+@_nb.njit(**_NJF)
+def _add3(a, b):
+    return (a[0] + b[0], a[1] + b[1], a[2] + b[2])
+
+
+@_nb.njit(**_NJF)
+def _sub3(a, b):
+    return (a[0] - b[0], a[1] - b[1], a[2] - b[2])
+
+
+@_nb.njit(**_NJF)
+def _mul3(a, s):
+    return (a[0] * s, a[1] * s, a[2] * s)
+
+
+@_nb.njit(**_NJF)
+def _prod3(a, b):
+    return (a[0] * b[0], a[1] * b[1], a[2] * b[2])
+
+
+@_nb.njit(**_NJF)
+def _div3(a, s):
+    return (a[0] / s, a[1] / s, a[2] / s)
+
+
+@_nb.njit(**_NJF)
+def _clip3(a, lo, hi):
+    return (min(max(a[0], lo), hi), min(max(a[1], lo), hi), min(max(a[2], lo), hi))
+
+
+@_nb.njit(**_NJF)
+def _max3(a):
+    return max(max(a[0], a[1]), a[2])
+
+
+@_nb.njit(**_NJF)
+def _lum3(L, c):
+    return c[0] * L[0] + c[1] * L[1] + c[2] * L[2]
+
+
+@_nb.njit(**_NJF)
+def _achromatic3(c, tol):
+    mx = max(max(c[0], c[1]), c[2])
+    mn = min(min(c[0], c[1]), c[2])
+    return (mx - mn) <= tol * max(mx, 1e-9)
+
+
+@_nb.njit(**_NJF)
+def _mean_color3(a, b):
+    """Cosine-weighted mean of a Schlick pair, a(1 − 1/21) + b/21, per channel."""
+    return (a[0] * (1 - _ET) + b[0] * _ET, a[1] * (1 - _ET) + b[1] * _ET, a[2] * (1 - _ET) + b[2] * _ET)
+
+
+@_nb.njit(**_NJF)
+def _schlick_fit_error(a, b, a2, b2):
+    """Cosine-weighted squared error of the Schlick pair (a2, b2) fitted to (a, b), one channel."""
+    da, db = a - a2, b - b2
+    return da * da * (1 - 2 * _ET + _ET2) + 2 * da * db * (_ET - _ET2) + db * db * _ET2
+
+
+@_nb.njit(**_NJF)
+def _nb_cone_cells(fb, Hc, Hi, Hf):
+    """The highlights' cone coordinates on the tables' ln-cone axis (the same for every family):
+    ``Hi``, ``Hf`` (n, P), made once per source (:func:`_descriptors`)."""
+    for h in range(Hc.shape[0]):
+        for p in range(Hc.shape[1]):
+            Hi[h, p], Hf[h, p] = _nb_cone_at(fb, Hc[h, p])
+
+
+@_nb.njit(**_NJF)
+def _singles(fb, Hi, Hf, p, single):
+    """The single-lobe lookups (``single`` (n, 3): roughness, gain, residual) of the highlights of
+    point ``p``, each made once per point."""
+    for h in range(Hi.shape[0]):
+        single[h, 0], single[h, 1], single[h, 2] = _nb_single_ij(fb, Hi[h, p], Hf[h, p])
+
+
+@_nb.njit(**_NJF)
+def _merge_group(fb, Hp, Hq, Hc, He, Hi, Hf, order, first, p, single):
+    """Merge the highlights ``order[first:]`` (sharpest first) of point ``p`` into one target lobe:
+    (roughness, gain-applied C⊥, C∥, merge residual, energy). ``single``: the highlights'
+    single-lobe lookups (:func:`_singles`)."""
+    n = order.shape[0]
+    if n <= first:
+        return 0.5, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0.0, 0.0
+    h = order[first]
+    cp, cq, cone, en = _hl3(Hp, h, p), _hl3(Hq, h, p), Hc[h, p], He[h, p]
+    i, fi = Hi[h, p], Hf[h, p]            # the current lobe: cone cell and single-lobe lookup
+    g, k, r_cur = single[h, 0], single[h, 1], single[h, 2]
+    res = 0.0
+    for t in range(first + 1, n):
+        h = order[t]
+        eb, cn = He[h, p], Hc[h, p]
+        tot = en + eb
+        if cone <= cn:
+            si, sf, bi, bf, es, r_s, r_b = i, fi, Hi[h, p], Hf[h, p], en, r_cur, single[h, 2]
+        else:
+            si, sf, bi, bf, es, r_s, r_b = Hi[h, p], Hf[h, p], i, fi, eb, single[h, 2], r_cur
+        share = es / tot if tot > 0 else 0.5
+        g, k, r = _nb_merge_ij(fb, si, sf, bi, bf, share)
+        # what merging costs over fitting each lobe alone (a single Smits lobe already leaves the
+        # Gaussian-vs-GGX shape residual, which no slot assignment changes)
+        d = r - (share * r_s + (1 - share) * r_b)
+        if d > res:
+            res = d
+        cp = _add3(cp, _hl3(Hp, h, p))
+        cq = _add3(cq, _hl3(Hq, h, p))
+        # equivalent single Smits lobe: cone of the same fitted roughness, energy rescaled
+        c_eq = _nb_cone_for_roughness(fb, g)
+        i, fi = _nb_cone_at(fb, c_eq)
+        _, k_eq, r_cur = _nb_single_ij(fb, i, fi)
+        scale = k / max(k_eq, 1e-9)
+        cp, cq, cone, en = _mul3(cp, scale), _mul3(cq, scale), c_eq, tot * scale
+        k = k_eq
+    return g, _mul3(cp, k), _mul3(cq, k), res, en
+
+
+@_nb.njit(**_NJF)
+def _highlights(fb, storm, L, Hp, Hq, Hc, He, Hi, Hf, order, metal, p, single):
+    """Point ``p``: base lobe (g, F0, F90), coat lobe (g, F0, F90), coat used, merge residual.
+
+    The sharpest highlight goes to the coat when it is achromatic and merging it with the others
+    would cost more than COAT_SPLIT (or, for Storm, its fitted F90 is far below 1), or when its
+    Fresnel curve cannot be the rest's (see the module notes); ``metal``: 1 / 0 the stack's metal
+    decision, −1 unknown. ``single``: scratch for :func:`_singles`."""
+    z = (0.0, 0.0, 0.0)
+    _singles(fb, Hi, Hf, p, single)
+    gA, pA, qA, rA, _ = _merge_group(fb, Hp, Hq, Hc, He, Hi, Hf, order, 0, p, single)
+    n = order.shape[0]
+    if n < 2:
+        return gA, pA, qA, 0.01, z, z, False, rA
+    s = order[0]
+    sp, sq, se = _hl3(Hp, s, p), _hl3(Hq, s, p), He[s, p]
+    tot = 0.0
+    for h in range(n):
+        tot += He[h, p]
+    split = rA > COAT_SPLIT
+    if storm:
+        # Storm's NDF ε inflates a sharp lobe, and the base specular cannot scale its F90 (fixed at 1
+        # in the specular workflow) while the clearcoat weight scales the whole lobe: a sharp white
+        # highlight whose fitted F90 (gain·C∥) is far below 1 goes to the clearcoat
+        split = split or (_lum3(L, _mul3(sq, single[s, 1])) < 0.5 * max(_lum3(L, sq), 1e-9))
+    # two highlights with different Fresnel curves cannot share one target lobe whatever their
+    # cones: a sharp dielectric-like lobe goes to the coat over a colored metal highlight, or over a
+    # base reflecting under a quarter of its C⊥/C∥ at normal incidence
+    rp, rq = z, z
+    for t in range(1, n):
+        rp = _add3(rp, _hl3(Hp, order[t], p))
+        rq = _add3(rq, _hl3(Hq, order[t], p))
+    r_s = _lum3(L, sp) / max(_lum3(L, sq), 1e-12)
+    r_b = _lum3(L, rp) / max(_lum3(L, rq), 1e-12)
+    over_metal = (not _achromatic3(rp, 0.08)) and r_b >= 0.25
+    if metal >= 0:
+        over_metal = over_metal and metal == 1
+    split = split or (r_s <= 0.25 and (over_metal or r_b < 0.25 * r_s))
+    # (a slot without energy at this point is no second highlight)
+    use = (_achromatic3(sp, 0.08) and _achromatic3(sq, 0.08) and split and se > 0.02 * tot
+           and tot - se > 1e-3 * tot)
+    if not use:
+        return gA, pA, qA, 0.01, z, z, False, rA
+    gB, pB, qB, rB, _ = _merge_group(fb, Hp, Hq, Hc, He, Hi, Hf, order, 1, p, single)
+    gc, kc = single[s, 0], single[s, 1]
+    return gB, pB, qB, gc, _mul3(sp, kc), _mul3(sq, kc), True, rB
+
+
+@_nb.njit(**_NJF)
+def _lambert_merge(fb, L, g, f0, f90, lam):
+    """Merge a fitted highlight (roughness ``g``, gain-applied ``f0``/``f90``) with a Lambertian of
+    color ``lam`` into one target lobe: (roughness, F0, F90, merged). Used where the target is a
+    metal (no diffuse to hold the Smits metal's Lambertian part)."""
+    el = _lum3(L, lam)
+    if not el > 1e-9:                       # (nothing to merge: the lookups below cannot change that)
+        return g, f0, f90, False
+    i, fi = _nb_cone_at(fb, _nb_cone_for_roughness(fb, g))
+    k = max(_nb_single_ij(fb, i, fi)[1], 1e-9)
+    hp, hq = _div3(f0, k), _div3(f90, k)
+    eh = _lum3(L, _mean_color3(hp, hq))
+    tot = eh + el
+    share = eh / tot if tot > 0 else 1.0
+    g2, k2, r2 = _nb_lambert_ij(fb, i, fi, share)
+    # only where one lobe holds both well (a broad highlight): what merging costs over fitting the
+    # highlight and the Lambertian alone stays under COAT_SPLIT; else the Lambertian stays a diffuse
+    # (a sharp highlight under dust keeps its roughness)
+    r_h = _nb_lambert_residual_end(fb, i, fi, 1)
+    r_l = _nb_lambert_residual_end(fb, i, fi, 0)
+    if r2 - (share * r_h + (1 - share) * r_l) <= COAT_SPLIT:
+        return g2, _mul3(_add3(hp, lam), k2), _mul3(_add3(hq, lam), k2), True
+    return g, f0, f90, False
+
+
+@_nb.njit(**_NJF)
+def _nb_preview_fit(fb, storm, L, a1, a2, Hp, Hq, Hc, He, Hi, Hf, order, Dp, Dq, single, out_dc, out_f0, out_s,
+                    flags):
+    """UsdPreviewSurface per point. ``single``: scratch (:func:`_hl_scratch`);
+    out_s columns: metallic (workflow), roughness, clearcoat, clearcoat roughness, ior; flags:
+    _PREVIEW_FLAGS. (Every array is used as a view without reference count: see _unmanaged.)"""
+    fb, single = _unmanaged(fb), _unmanaged(single)
+    Hp, Hq, Hc, He, order = _unmanaged(Hp), _unmanaged(Hq), _unmanaged(Hc), _unmanaged(He), _unmanaged(order)
+    Hi, Hf = _unmanaged(Hi), _unmanaged(Hf)
+    Dp, Dq, out_dc, out_f0 = _unmanaged(Dp), _unmanaged(Dq), _unmanaged(out_dc), _unmanaged(out_f0)
+    z = (0.0, 0.0, 0.0)
+    for p in range(Dp.shape[0]):
+        g, f0, f90, gc, cf0, cf90, use_coat, res = _highlights(fb, storm, L, Hp, Hq, Hc, He, Hi, Hf, order, -1, p,
+                                                               single)
+        dp, dq = _row3(Dp, p), _row3(Dq, p)
+        f0c = _clip3(f0, 0.0, 1.0)
+        lin = _add3(_mul3(dp, a1), _mul3(dq, a2))
+        dc_spec = (max(lin[0] / max(1.0 - f0c[0], 0.01), 0.0), max(lin[1] / max(1.0 - f0c[1], 0.01), 0.0),
+                   max(lin[2] / max(1.0 - f0c[2], 0.01), 0.0))
+        # metallic workflow (F0 = F90 = diffuseColor, no diffuse) where it fits better; for a
+        # metal-like highlight the Smits Lambertian part (a rough metal's r share) merges into the
+        # specular lobe
+        metal_like = _lum3(L, f0) > 0.25 * _lum3(L, f90)
+        gL, f0L, f90L, merged = _lambert_merge(fb, L, g, f0, f90, dq if metal_like else z)
+        dq_left = z if merged else dq
+        err_spec = (_schlick_fit_error(f0[0], f90[0], f0c[0], 1.0) * L[0]
+                    + _schlick_fit_error(f0[1], f90[1], f0c[1], 1.0) * L[1]
+                    + _schlick_fit_error(f0[2], f90[2], f0c[2], 1.0) * L[2])
+        metal_dc = _clip3(_mean_color3(f0L, f90L), 0.0, 1.0)
+        left = _lum3(L, _add3(_mul3(dp, a1), _mul3(dq_left, a2)))
+        err_metal = (_schlick_fit_error(f0L[0], f90L[0], metal_dc[0], metal_dc[0]) * L[0]
+                     + _schlick_fit_error(f0L[1], f90L[1], metal_dc[1], metal_dc[1]) * L[1]
+                     + _schlick_fit_error(f0L[2], f90L[2], metal_dc[2], metal_dc[2]) * L[2]) + left ** 2
+        metal_wf = err_metal < err_spec
+        if metal_wf:
+            g = gL
+        _put3(out_dc, p, metal_dc if metal_wf else dc_spec)
+        _put3(out_f0, p, f0c)
+        # clearcoat: weight scales the whole lobe, ior gives its F0 (in the specular workflow ior
+        # only affects the clearcoat; in the metallic workflow at metallic = 1 it does not matter)
+        cc = min(max(_lum3(L, cf90), 0.0), 1.0)
+        ratio = min(max(_lum3(L, cf0) / max(_lum3(L, cf90), 1e-9), 0.0), 0.95)
+        sq = math.sqrt(ratio)
+        ior = (1 + sq) / max(1 - sq, 1e-3) if (use_coat and cc > 0) else 1.5
+        if not (metal_wf or use_coat):
+            ior = 1.5
+        out_s[p, 0] = 1.0 if metal_wf else 0.0
+        out_s[p, 1] = min(max(g, 0.0), 1.0)
+        out_s[p, 2] = cc if use_coat else 0.0
+        out_s[p, 3] = min(max(gc if use_coat else 0.01, 0.0), 1.0)
+        out_s[p, 4] = max(ior, 1.0001)
+        hl_energy = _lum3(L, _mean_color3(f0, f90))
+        flags[p, 0] = (((not metal_wf) and abs(_lum3(L, f90) - 1.0) > 0.25 and hl_energy > 0.01)
+                       or (metal_wf and _lum3(L, _sub3(f90, f0)) > 0.1))
+        flags[p, 1] = metal_wf and left > 0.02
+        flags[p, 2] = res > COAT_SPLIT
+        flags[p, 3] = use_coat and not _achromatic3(cf0, 0.08)
+        flags[p, 4] = (not metal_wf) and (not _achromatic3(f90, 0.15)) and hl_energy > 0.01
+
+
+@_nb.njit(**_NJF)
+def _ms_factor(E, f0, f90, forward):
+    """:func:`_ms_scale` of one channel (E: the white albedo average at the lobe's roughness)."""
+    fa = max(f0 * (1 - _ET) + f90 * _ET, 0.0)
+    if forward:
+        fb = fa / (1 + fa * (1 - E))
+    else:
+        fb = fa / max(1 - min(fa, 1.0) * (1 - E), 1e-6)
+    return fb / max(fa, 1e-12) if fa > 1e-9 else 1.0
+
+
+@_nb.njit(**_NJF)
+def _nb_ms_scale_points(ET, q, R, A, ii, f0, f90, g, forward, out):
+    R, A, f0, f90 = _unmanaged(R), _unmanaged(A), _unmanaged(f0), _unmanaged(f90)
+    for p in range(f0.shape[0]):
+        E = mf._nb_ggx_albedo_avg(R, A, min(max(g[p], 0.0), 1.0))
+        for c in range(3):
+            out[p, c] = _ms_factor(E, f0[p, c], f90[p, c], forward)
+
+
+@_nb.njit(**_NJF)
+def _mu_cells(ET, q, out):
+    """The albedo table's μ cell (index as a float, fraction) of each GL view cosine: rows 0, 1 of
+    ``out`` (made once per kernel call)."""
+    for n in range(q.shape[1]):
+        i, f = mf._nb_lerp(abs(q[0, n]), 0.0, 1.0, ET.shape[0])
+        out[0, n], out[1, n] = float(i), f
+
+
+@_nb.njit(**_NJF)
+def _diel_nodes(ET, cells, rough, eta, out):
+    """out[n] = diel_albedo(μ_n, rough, eta) on the GL view cosines (``cells``: :func:`_mu_cells`)."""
+    j, fj, k, fk = mf._nb_diel_coords(ET.shape[1], ET.shape[2], rough, eta)
+    for n in range(out.shape[0]):
+        out[n] = mf._nb_diel_cell(ET, int(cells[0, n]), cells[1, n], j, fj, k, fk)
+
+
+@_nb.njit(**_NJF)
+def _moments(q, coat_t):
+    """A = ∫2μ(1 − (1−μ)⁵)T dμ and B = ∫2μ(1−μ)⁵T dμ of :func:`_coat_pair_moments`."""
+    A = 0.0
+    B = 0.0
+    for n in range(coat_t.shape[0]):
+        A += 2 * (coat_t[n] * q[3, n]) * q[1, n]
+        B += 2 * (coat_t[n] * q[4, n]) * q[1, n]
+    return A, B
+
+
+@_nb.njit(**_NJF)
+def _coat_moments(ET, q, coat_t, cw, gc, coat_ior):
+    """(T(1), A, B) of :func:`_coat_pair_moments` for one point (``coat_t`` on the GL nodes)."""
+    j, fj, k, fk = mf._nb_diel_coords(ET.shape[1], ET.shape[2], min(max(gc, 0.0), 1.0), coat_ior)
+    t1 = 1 - cw * mf._nb_diel_at(ET, 1.0, j, fj, k, fk)
+    A, B = _moments(q, coat_t)
+    return t1, A, B
+
+
+@_nb.njit(**_NJF)
+def _nb_coat_moments_points(ET, q, R, A, ii, coat_t, cw, gc, coat_ior, out):
+    ET, q, coat_t = _unmanaged(ET), _unmanaged(q), _unmanaged(coat_t)
+    for p in range(coat_t.shape[0]):
+        out[p, 0], out[p, 1], out[p, 2] = _coat_moments(ET, q, coat_t[p], cw[p], gc[p], coat_ior[p])
+
+
+@_nb.njit(**_NJF)
+def _diffuse_coeffs1(q, ii, tmu):
+    """(a⊥, a∥) of :func:`_diffuse_coeffs` for one point."""
+    s1 = 0.0
+    s2 = 0.0
+    s3 = 0.0
+    for n in range(tmu.shape[0]):
+        s1 += tmu[n] * q[2, n] * q[1, n]
+        s2 += tmu[n] * q[1, n]
+        s3 += tmu[n] * tmu[n] * q[1, n]
+    den = s3 * ii[1]
+    return s1 * ii[0] / den, s2 * ii[1] / den
+
+
+@_nb.njit(**_NJF)
+def _nb_diffuse_coeffs_points(ET, q, R, A, ii, tmu, out):
+    q, tmu = _unmanaged(q), _unmanaged(tmu)
+    for p in range(tmu.shape[0]):
+        out[p, 0], out[p, 1] = _diffuse_coeffs1(q, ii, tmu[p])
+
+
+@_nb.njit(**_NJF)
+def _widen(r, rc4, cw):
+    """OpenPBR's base roughness widened by a coat: mix(r, (2 rc⁴ + r⁴)^¼, cw)."""
+    r2 = r * r
+    return r + (math.sqrt(math.sqrt(min(1.0, rc4 + r2 * r2))) - r) * cw
+
+
+@_nb.njit(**_NJF)
+def _relative_ior(s, c, cw):
+    """OpenPBR's specular IOR relative to the coat: mix(s, max(s/c, c/s), cw)."""
+    return s + (max(s / c, c / s) - s) * cw
+
+
+@_nb.njit(**_NJF)
+def _nb_mx_fit(fb, ET, q, R, A, ii, L, model, Hp, Hq, Hc, He, Hi, Hf, order, Dp, Dq, metal_hint, metallic,
+               transmission, single, mus, out_base, out_spec, out_f0, out_f90, out_s, flags):
+    """OpenPBR (``model`` 0) / Standard Surface (1) per point. ``single``, ``mus``: scratch
+    (:func:`_hl_scratch`, (6, GL nodes)); out_s columns: metalness, roughness, η, coat
+    weight, coat IOR, coat roughness, coat used, OpenPBR specular roughness and IOR (the inverses
+    of its coat's widening and relative IOR; Standard Surface: roughness and η); flags: _MX_FLAGS.
+    (Every array is used as a view without reference count: see _unmanaged.)"""
+    fb, ET, q, R, A = _unmanaged(fb), _unmanaged(ET), _unmanaged(q), _unmanaged(R), _unmanaged(A)
+    Hp, Hq, Hc, He, order = _unmanaged(Hp), _unmanaged(Hq), _unmanaged(Hc), _unmanaged(He), _unmanaged(order)
+    Hi, Hf, single = _unmanaged(Hi), _unmanaged(Hf), _unmanaged(single)
+    Dp, Dq, metal_hint, metallic = _unmanaged(Dp), _unmanaged(Dq), _unmanaged(metal_hint), _unmanaged(metallic)
+    out_base, out_spec = _unmanaged(out_base), _unmanaged(out_spec)
+    out_f0, out_f90 = _unmanaged(out_f0), _unmanaged(out_f90)
+    nmu = q.shape[1]
+    Ec, E, coat_t, tmu = _unmanaged(mus[0]), _unmanaged(mus[1]), _unmanaged(mus[2]), _unmanaged(mus[3])
+    cells = _unmanaged(mus[4:6])
+    _mu_cells(ET, q, cells)
+    # no coat (weight 0): it passes T(μ) = 1 − 0·E_c = 1 exactly, whose moments are these
+    for n in range(nmu):
+        coat_t[n] = 1.0
+    A1, B1 = _moments(q, coat_t)
+    z = (0.0, 0.0, 0.0)
+    for p in range(Dp.shape[0]):
+        hint = metal_hint[p]
+        g, f0, f90, gc, cf0, cf90, use_coat, res = _highlights(fb, False, L, Hp, Hq, Hc, He, Hi, Hf, order, hint, p,
+                                                               single)
+        dp, dq = _row3(Dp, p), _row3(Dq, p)
+        if hint >= 0:
+            m = min(max(metallic[p], 0.0), 1.0)
+        else:
+            m = min(max((_lum3(L, f0) / max(_lum3(L, f90), 1e-9) - 0.1) / 0.4, 0.0), 1.0)
+        metal = m >= 0.5
+        # a metal target has no diffuse: a metal-like highlight takes the Smits Lambertian part along
+        g, f0, f90, merged = _lambert_merge(fb, L, g, f0, f90, dq if metal else z)
+        if merged:
+            dq = z
+        # OpenPBR / Standard Surface metals add Kulla–Conty multiple scattering to the fitted
+        # single-scattering lobe: take that energy back out of the Fresnel colors
+        if metal:
+            Eavg = mf._nb_ggx_albedo_avg(R, A, min(max(g, 0.0), 1.0))
+            msk = (_ms_factor(Eavg, f0[0], f90[0], True), _ms_factor(Eavg, f0[1], f90[1], True),
+                   _ms_factor(Eavg, f0[2], f90[2], True))
+            f0, f90 = _prod3(f0, msk), _prod3(f90, msk)
+        cw = min(max(_lum3(L, cf90), 0.0), 1.0) if use_coat else 0.0
+        cratio = min(max(_lum3(L, cf0) / max(_lum3(L, cf90), 1e-9), 1e-4), 0.9)
+        coat_ior = mf._nb_f0_to_ior(cratio) if use_coat else 1.5
+        if not use_coat:
+            gc = 0.1
+        # the coat takes 1 − cw·E_c(μo) from everything below: undo its average on the base colors
+        if cw != 0.0:
+            _diel_nodes(ET, cells, min(max(gc, 0.0), 1.0), coat_ior, Ec)
+            for n in range(nmu):
+                coat_t[n] = 1 - cw * Ec[n]
+            t1, mA, mB = _coat_moments(ET, q, coat_t, cw, gc, coat_ior)
+        else:
+            for n in range(nmu):
+                coat_t[n] = 1.0
+            t1, mA, mB = 1.0, A1, B1
+        f0p, f90p = f0, f90
+        f0 = _div3(f0p, max(t1, 1e-6))
+        mean = _add3(_mul3(f0p, 20.0 / 21.0), _div3(f90p, 21.0))
+        bb = max(mB, 1e-9)
+        f90 = (max((mean[0] - f0[0] * mA) / bb, 0.0), max((mean[1] - f0[1] * mA) / bb, 0.0),
+               max((mean[2] - f0[2] * mA) / bb, 0.0))
+        # highlight: metal share m with base F0 = C⊥/C∥ and weight from C∥; dielectric share with ior
+        metal_color = (min(max(f0[0] / max(f90[0], 1e-9), 0.0), 1.0), min(max(f0[1] / max(f90[1], 1e-9), 0.0), 1.0),
+                       min(max(f0[2] / max(f90[2], 1e-9), 0.0), 1.0))
+        diel_ratio = min(max(_lum3(L, f0) / max(_lum3(L, f90), 1e-9), 1e-4), 0.9)
+        eta_d = mf._nb_f0_to_ior(0.04 if metal else diel_ratio)
+        rough = min(max(g, 0.0), 1.0)
+        # diffuse under the dielectric specular (albedo scaling 1 − w·E(μo)) and the coat
+        _diel_nodes(ET, cells, rough, eta_d, E)
+        if model == 1:
+            spec_w = min(max(1.0 if metal else _lum3(L, f90), 0.0), 1.0)
+            for n in range(nmu):
+                tmu[n] = (1 - spec_w * E[n]) * coat_t[n]
+        else:
+            for n in range(nmu):
+                tmu[n] = (1 - E[n]) * coat_t[n]
+        a1, a2 = _diffuse_coeffs1(q, ii, tmu)
+        diff = (max(a1 * dp[0] + a2 * dq[0], 0.0), max(a1 * dp[1] + a2 * dq[1], 0.0),
+                max(a1 * dp[2] + a2 * dq[2], 0.0))
+        one_m = max((1 - m) * (1 - min(max(transmission[p], 0.0), 0.999)), 1e-6)
+        diel_color = _clip3(_div3(diff, one_m), 0.0, 1.0)
+        if model == 1:
+            metal_color = _clip3(f0, 0.0, 1.0)
+        mtint = z
+        if model == 0:
+            # OpenPBR's metal: specular_weight × F82-tint Schlick (F0 = base_color, F(1/7) = tint ×
+            # Schlick(1/7), F90 = 1). Match F90 = sw, F0 = sw·base_color and the Smits Schlick at
+            # μ̄ = 1/7 (Hoffman's definition of the tint). F90 = specular_weight ≥ F0: a base
+            # highlight darker at grazing than at normal incidence (a metal under a coat, whose
+            # collapse already took the coat's grazing reflection out of C∥) keeps its F0 and gets
+            # the drop through the F82 tint
+            msw = max(max(_max3(f90), _max3(f0)), 1e-6)
+            mf0 = _clip3(_div3(f0, msw), 0.0, 1.0)
+            want = _add3(f0, _mul3(_sub3(f90, f0), _TB82))
+            mtint = (min(max(want[0] / max(msw * (mf0[0] + (1 - mf0[0]) * _TB82), 1e-9), 0.0), 1.0),
+                     min(max(want[1] / max(msw * (mf0[1] + (1 - mf0[1]) * _TB82), 1e-9), 0.0), 1.0),
+                     min(max(want[2] / max(msw * (mf0[2] + (1 - mf0[2]) * _TB82), 1e-9), 0.0), 1.0))
+            metal_color = mf0
+        em = m * _lum3(L, _mean_color3(f0, f90))
+        ed = (1 - m) * _lum3(L, diff)
+        wm = em / max(em + ed, 1e-12)
+        if m >= 1 - 1e-9:
+            wm = 1.0
+        elif m <= 1e-9:
+            wm = 0.0
+        _put3(out_base, p, _add3(_mul3(metal_color, wm), _mul3(diel_color, 1 - wm)))
+        flags[p, 0] = (m > 0.01 and m < 0.99 and ed > 0.01
+                       and max(max(abs(metal_color[0] - diel_color[0]), abs(metal_color[1] - diel_color[1])),
+                               abs(metal_color[2] - diel_color[2])) > 0.1)
+        flags[p, 1] = res > COAT_SPLIT
+        if metal:
+            spec = mtint if model == 0 else _clip3(_div3(f90, max(_max3(f90), 1e-9)), 0.0, 1.0)
+        else:
+            spec = _clip3(f90, 0.0, 1.0)
+        _put3(out_spec, p, spec)
+        _put3(out_f0, p, f0)
+        _put3(out_f90, p, f90)
+        gc = min(max(gc, 0.0), 1.0)
+        out_s[p, 0] = m
+        out_s[p, 1] = rough
+        out_s[p, 2] = eta_d
+        out_s[p, 3] = cw
+        out_s[p, 4] = coat_ior
+        out_s[p, 5] = gc
+        out_s[p, 6] = 1.0 if use_coat else 0.0
+        s_rough, s_ior = rough, max(eta_d, 1.0001)
+        if model == 0 and cw > 0:
+            # base roughness widened by the coat and specular IOR relative to it: invert both
+            rc4 = 2 * (gc * gc) * (gc * gc)
+            lo, hi = 0.0, 1.0
+            for _ in range(40):
+                mid = 0.5 * (lo + hi)
+                if _widen(mid, rc4, cw) < rough:
+                    lo = mid
+                else:
+                    hi = mid
+            s_rough = 0.5 * (lo + hi)
+            target = s_ior
+            lo, hi = max(coat_ior, 1.0001), 6.0
+            for _ in range(40):
+                mid = 0.5 * (lo + hi)
+                if _relative_ior(mid, coat_ior, cw) < target:
+                    lo = mid
+                else:
+                    hi = mid
+            s_ior = 0.5 * (lo + hi)
+            # a full coat sees only max(s/c, c/s): s = c/η below the coat's IOR gives the same
+            # surface; take whichever of the two lies nearer the usual 1.5
+            low = coat_ior / target
+            if cw >= 1 - 1e-9 and low >= 1.0001 and abs(low - 1.5) < abs(s_ior - 1.5):
+                s_ior = low
+        out_s[p, 7] = s_rough
+        out_s[p, 8] = s_ior if model == 0 else eta_d
+
+
+@_nb.njit(**_NJF)
+def _single_front(L, dr, cones, rho_max, hint, Sp, Sq, cs, Rp, Rq, cr, Dp, Dq):
+    """The one-layer fit of one point up to its roughness ρ (see :func:`smits_to_single_layer`):
+    (metal, fresnel_grazing_scale, fresnel_normal_scale, metal C⊥ ratio, highlight C⊥, (1 − C⊥d)²,
+    mean colors of the two highlights, which highlights carry energy, ρ)."""
+    Es = _add3(Sp, _mul3(_sub3(Sq, Sp), _ET))          # cosine-weighted mean colors of the highlights
+    Er = _add3(Rp, _mul3(_sub3(Rq, Rp), _ET))
+    es, er = _lum3(L, Es), _lum3(L, Er)
+    has_s, has_r = es > 1e-7, er > 1e-7
+    # the shared Fresnel ratio C⊥/C∥ per channel
+    num, den = _add3(Sp, Rp), _add3(Sq, Rq)
+    ratio = (num[0] / max(den[0], 1e-12) if den[0] > 1e-12 else 0.0,
+             num[1] / max(den[1], 1e-12) if den[1] > 1e-12 else 0.0,
+             num[2] / max(den[2], 1e-12) if den[2] > 1e-12 else 0.0)
+    # metal or dielectric: the stack's presence-weighted metallic, else (a bare LobeSet) a Fresnel
+    # ratio with luminance above 0.25
+    metal = hint == 1 if hint >= 0 else _lum3(L, ratio) > 0.25
+    fgs = min(max(1.0 / max(_max3(ratio), 1e-12), 0.0), 1.0)
+    c_perp_metal = _clip3(_mul3(ratio, fgs), 0.0, 1.0)
+    fns = max(_lum3(L, ratio) * fgs / dr, 0.0)
+    c_perp_diel = min(max(dr * fns, 0.0), 1.0)
+    c_perp_s = c_perp_metal if metal else (c_perp_diel, c_perp_diel, c_perp_diel)
+    c_perp_d = 1.0 if metal else c_perp_diel
+    # roughness: the energy-weighted ρ at which each lobe is natural (its cone from ρ alone, the
+    # dielectric diffuse's ∥/⊥ split r = ρ²), kept where the lobe weights are well away from 0
+    dp, dq = _lum3(L, Dp), _lum3(L, Dq)
+    q = dq / max(dp, 1e-12) if dp > 1e-12 else (1e6 if dq > 0 else 0.0)
+    k2 = (1.0 - c_perp_d) ** 2
+    r = q * k2 / (1.0 + q * k2)
+    rho_s = min(max((cs - cones[0]) / cones[1], 0.0), 1.0)
+    rho_r = min(max((cr - cones[2]) / cones[3], 0.0), 1.0)
+    rho_d = math.sqrt(min(max(r, 0.0), 1.0))
+    ed = 0.0 if metal else _lum3(L, _add3(_mul3(Dp, _K2021), Dq))
+    tot = es + er + ed
+    rho = (es * rho_s + er * rho_r + ed * rho_d) / max(tot, 1e-12) if tot > 1e-12 else 0.5
+    tot_h = max(es + er, 1e-12)
+    small_s, small_r = has_s and es <= 0.01 * tot_h, has_r and er <= 0.01 * tot_h
+    has_s, has_r = has_s and not small_s, has_r and not small_r
+    Es, Er = (_add3(Es, Er) if small_r and has_s else Es), (_add3(Er, Es) if small_s and has_r else Er)
+    if has_s and has_r:
+        rho = min(max(rho, 0.2), 0.4)
+    elif has_s:
+        rho = min(max(rho, 0.3), rho_max)
+    elif has_r:
+        rho = min(rho, 0.3)
+    rho = min(rho, rho_max if (has_s or has_r) else 1.0)
+    return metal, fgs, fns, c_perp_metal, c_perp_s, k2, Es, Er, has_s, has_r, rho
+
+
+@_nb.njit(**_NJF)
+def _nb_single_layer_rho(L, dr, cones, rho_max, hint, Sp, Sq, cs, Rp, Rq, cr, Dp, Dq, out):
+    Sp, Sq, Rp, Rq, Dp, Dq = (_unmanaged(Sp), _unmanaged(Sq), _unmanaged(Rp), _unmanaged(Rq), _unmanaged(Dp),
+                              _unmanaged(Dq))
+    for p in range(Dp.shape[0]):
+        out[p] = _single_front(L, dr, cones, rho_max, hint[p], _row3(Sp, p), _row3(Sq, p), cs[p], _row3(Rp, p),
+                               _row3(Rq, p), cr[p], _row3(Dp, p), _row3(Dq, p))[10]
+
+
+@_nb.njit(**_NJF)
+def _nb_single_layer_fit(L, dr, cones, rho_max, hint, Sp, Sq, cs, Rp, Rq, cr, Dp, Dq, w, cs_nat, cr_nat,
+                         out_color, out_st, out_rt, out_s, flags):
+    """The one-layer fit per point, given the reflection weight ``w`` and the natural cones of its
+    ρ (:func:`_nb_single_layer_rho`). out_s columns: roughness, metallic, diffuse_scale,
+    specular_scale, reflection_scale, specular_size, reflection_size, fresnel_normal_scale,
+    fresnel_grazing_scale; flags: diffuse_under_metal."""
+    Sp, Sq, Rp, Rq, Dp, Dq = (_unmanaged(Sp), _unmanaged(Sq), _unmanaged(Rp), _unmanaged(Rq), _unmanaged(Dp),
+                              _unmanaged(Dq))
+    out_color, out_st, out_rt = _unmanaged(out_color), _unmanaged(out_st), _unmanaged(out_rt)
+    for p in range(Dp.shape[0]):
+        Dp_, Dq_ = _row3(Dp, p), _row3(Dq, p)
+        metal, fgs, fns, c_perp_metal, c_perp_s, k2, Es, Er, has_s, has_r, rho = _single_front(
+            L, dr, cones, rho_max, hint[p], _row3(Sp, p), _row3(Sq, p), cs[p], _row3(Rp, p), _row3(Rq, p), cr[p],
+            Dp_, Dq_)
+        r = rho * rho
+        wp = w[p]
+        # highlights: mean colors through scale × tint over the mean of the unit-weight Fresnel curve
+        u = _add3(c_perp_s, _mul3(_sub3((fgs, fgs, fgs), c_perp_s), _ET))
+        Ws = (Es[0] / max(u[0], 1e-12), Es[1] / max(u[1], 1e-12), Es[2] / max(u[2], 1e-12))
+        Wr = (Er[0] / max(u[0], 1e-12), Er[1] / max(u[1], 1e-12), Er[2] / max(u[2], 1e-12))
+        ws_max, wr_max = _max3(Ws), _max3(Wr)
+        one = (1.0, 1.0, 1.0)
+        st = _clip3(_div3(Ws, max(ws_max, 1e-12)), 0.0, np.inf) if has_s else one
+        rt = _clip3(_div3(Wr, max(wr_max, 1e-12)), 0.0, np.inf) if has_r else one
+        # diffuse: mean color C⊥d (20/21)² + C∥d kept through color × diffuse_scale
+        Ed = _add3(_mul3(Dp_, _K2021), Dq_)
+        kd = (1 - r) * k2 * _K2021 + r
+        want = _div3(Ed, max(kd, 1e-12))
+        ds_diel = _max3(want)
+        col_diel = _div3(want, max(ds_diel, 1e-12)) if ds_diel > 1e-12 else one
+        le = _lum3(L, Ed)
+        ds_metal = le / max(_lum3(L, c_perp_metal) * r, 1e-12) if le > 1e-12 else 0.0
+        _put3(out_color, p, _clip3(c_perp_metal if metal else col_diel, 0.0, 1.0))
+        _put3(out_st, p, st)
+        _put3(out_rt, p, rt)
+        out_s[p, 0] = min(max(rho, 0.0), 1.0)
+        out_s[p, 1] = 1.0 if metal else 0.0
+        out_s[p, 2] = ds_metal if metal else ds_diel
+        out_s[p, 3] = ws_max / max((1 - r) * (1 - wp), 1e-12) if has_s else 0.0
+        out_s[p, 4] = wr_max / max((1 - r) * wp, 1e-12) if has_r else 0.0
+        out_s[p, 5] = cs[p] / cs_nat[p] if has_s else 1.0
+        out_s[p, 6] = cr[p] / cr_nat[p] if has_r else 1.0
+        out_s[p, 7] = 1.0 if metal else fns
+        out_s[p, 8] = fgs
+        # a metal's diffuse takes the metal's color: dropped where it differed
+        tint_d = _div3(Ed, max(_max3(Ed), 1e-12))
+        cn = _div3(c_perp_metal, max(_max3(c_perp_metal), 1e-12))
+        flags[p, 0] = (metal and le > 0.01
+                       and max(max(abs(tint_d[0] - cn[0]), abs(tint_d[1] - cn[1])), abs(tint_d[2] - cn[2])) > 0.1)
 
 
 # ----------------------------------------------------------------------------- copy baselines
@@ -1740,16 +2419,16 @@ def smits_to_single_layer(src, lobes=None, openpbr=None):
     split is then the only approximation).
     Points with transmitted light go through :func:`smits_to_openpbr` and :func:`openpbr_to_smits`
     (one layer with transmission); anisotropy and tilted normals are dropped as in the other fits.
-    ``lobes``: the float64 collapse of ``src`` (:func:`collapsed`); ``openpbr``: its OpenPBR fit,
-    when the caller has both already (a bake fits every target from one collapse).
+    ``lobes``: the float64 collapse of ``src`` (:func:`collapsed`), or ``src`` a :class:`FitSource`
+    (:func:`prepare`); ``openpbr``: its OpenPBR fit, when the caller has both already (a bake fits
+    every target from one collapse).
     """
     from usdsmits.model.layering import _expand, merge_lobes
 
-    desc = _descriptors(src, lobes)
+    fs = prepare(src, lobes)
+    desc, sc, P = fs.desc, fs.sc, fs.P
     ls = desc["lobeset"]
-    P = desc["P"]
     dropped = _Dropped()
-    sc = _stack_scalars(src, P)
     _common_dropped(desc, sc, dropped, has_transmission=True, has_thin=True)
     z3 = np.zeros((P, 3))
 
@@ -1761,86 +2440,37 @@ def smits_to_single_layer(src, lobes=None, openpbr=None):
         for nxt in got[1:]:
             cur = merge_lobes(cur, nxt, cat, P)
         cone = K.exponent_to_cone(np.sqrt(cur.p_t * cur.p_b))
-        return np.asarray(cur.cperp, np.float64), np.asarray(cur.cpar, np.float64), np.broadcast_to(cone, (P,))
+        c = np.ascontiguousarray
+        return (c(cur.cperp, dtype=np.float64), c(cur.cpar, dtype=np.float64),
+                c(np.broadcast_to(cone, (P,)), dtype=np.float64))
 
     Sp, Sq, cone_s = merged("S", LY.SPECULAR)
     Rp, Rq, cone_r = merged("R", LY.REFLECTION)
     Dp, Dq = desc["D"]
-    Es = Sp + (Sq - Sp) * _ET             # cosine-weighted mean colors of the highlights
-    Er = Rp + (Rq - Rp) * _ET
-    es, er = _lum(Es), _lum(Er)
-    has_s, has_r = es > 1e-7, er > 1e-7
-    # the shared Fresnel ratio C⊥/C∥ per channel
-    num, den = Sp + Rp, Sq + Rq
-    ratio = np.where(den > 1e-12, num / np.maximum(den, 1e-12), 0.0)
-    # metal or dielectric: the stack's presence-weighted metallic where the source is a stack, else
-    # (a bare LobeSet) a Fresnel ratio with luminance above 0.25
-    metal = (sc["metallic"] >= 0.5) if sc["metallic"] is not None else (_lum(ratio) > 0.25)
-    fgs = np.clip(1.0 / np.maximum(ratio.max(1), 1e-12), 0.0, 1.0)
-    c_perp_metal = np.clip(ratio * fgs[:, None], 0.0, 1.0)
-    fns = np.clip(_lum(ratio) * fgs / K.DIELECTRIC_REFLECTANCE, 0.0, None)
-    c_perp_diel = np.clip(K.DIELECTRIC_REFLECTANCE * fns, 0.0, 1.0)
-    c_perp_s = np.where(metal[:, None], c_perp_metal, c_perp_diel[:, None])
-    c_perp_d = np.where(metal, 1.0, c_perp_diel)
-    # roughness: the energy-weighted ρ at which each lobe is natural (its cone from ρ alone, the
-    # dielectric diffuse's ∥/⊥ split r = ρ²), so that scales and sizes stay near 1 and vary smoothly
-    # from texel to texel (a standin's textures are filtered); then kept where the lobe weights are
-    # well away from 0 (w(ρ) = 1 − smoothstep(0.1, 0.5, ρ)): [0.2, 0.4] with both highlights, ≥ 0.3
-    # with the specular one only, ≤ 0.3 with the reflection one only
-    dp, dq = _lum(Dp), _lum(Dq)
-    q = np.where(dp > 1e-12, dq / np.maximum(dp, 1e-12), np.where(dq > 0, 1e6, 0.0))
-    k2 = (1.0 - c_perp_d) ** 2
-    r = q * k2 / (1.0 + q * k2)
-    a_s, b_s = K.SPECULAR_CONE
-    a_r, b_r = K.REFLECTION_CONE
-    rho_s = np.clip((cone_s - a_s) / b_s, 0.0, 1.0)
-    rho_r = np.clip((cone_r - a_r) / b_r, 0.0, 1.0)
-    rho_d = np.sqrt(np.clip(r, 0.0, 1.0))
-    ed = np.where(metal, 0.0, _lum(Dp * (20.0 / 21.0) ** 2 + Dq))
-    tot = es + er + ed
-    rho = np.where(tot > 1e-12, (es * rho_s + er * rho_r + ed * rho_d) / np.maximum(tot, 1e-12), 0.5)
-    tot_h = np.maximum(es + er, 1e-12)
-    small_s, small_r = has_s & (es <= 0.01 * tot_h), has_r & (er <= 0.01 * tot_h)
-    has_s, has_r = has_s & ~small_s, has_r & ~small_r
-    Es, Er = Es + np.where((small_r & has_s)[:, None], Er, 0.0), Er + np.where((small_s & has_r)[:, None], Es, 0.0)
-    rho = np.where(has_s & has_r, np.clip(rho, 0.2, 0.4),
-                   np.where(has_s, np.clip(rho, 0.3, RHO_MAX), np.where(has_r, np.minimum(rho, 0.3), rho)))
-    rho = np.minimum(rho, np.where(has_s | has_r, RHO_MAX, 1.0))
-    r = rho * rho
-    w = K.reflection_weight(rho)
-    u = c_perp_s + (fgs[:, None] - c_perp_s) * _ET     # mean of the unit-weight Fresnel curve
-    Ws = Es / np.maximum(u, 1e-12)
-    Wr = Er / np.maximum(u, 1e-12)
-    ws_max, wr_max = Ws.max(1), Wr.max(1)
-    spec_scale = np.where(has_s, ws_max / np.maximum((1 - r) * (1 - w), 1e-12), 0.0)
-    refl_scale = np.where(has_r, wr_max / np.maximum((1 - r) * w, 1e-12), 0.0)
-    spec_tint = np.where(has_s[:, None], Ws / np.maximum(ws_max, 1e-12)[:, None], 1.0)
-    refl_tint = np.where(has_r[:, None], Wr / np.maximum(wr_max, 1e-12)[:, None], 1.0)
-    size_s = np.where(has_s, cone_s / K.specular_cone_degrees(rho), 1.0)
-    size_r = np.where(has_r, cone_r / K.reflection_cone_degrees(rho), 1.0)
-    # diffuse: mean color C⊥d (20/21)² + C∥d kept through color × diffuse_scale
-    Ed = Dp * (20.0 / 21.0) ** 2 + Dq
-    kd = (1 - r) * k2 * (20.0 / 21.0) ** 2 + r
-    want = Ed / np.maximum(kd, 1e-12)[:, None]
-    ds_diel = want.max(1)
-    col_diel = np.where(ds_diel[:, None] > 1e-12, want / np.maximum(ds_diel, 1e-12)[:, None], 1.0)
-    ds_metal = np.where(_lum(Ed) > 1e-12, _lum(Ed) / np.maximum(_lum(c_perp_metal) * r, 1e-12), 0.0)
-    color = np.where(metal[:, None], c_perp_metal, col_diel)
-    ds = np.where(metal, ds_metal, ds_diel)
-    tint_d = Ed / np.maximum(Ed.max(1, keepdims=True), 1e-12)
-    dropped.flag("diffuse_under_metal", metal & (_lum(Ed) > 0.01)
-                 & (np.abs(tint_d - c_perp_metal / np.maximum(c_perp_metal.max(1, keepdims=True), 1e-12)).max(1) > 0.1))
+    args = (_lum_weights(), float(K.DIELECTRIC_REFLECTANCE), tuple(float(x) for x in K.SPECULAR_CONE + K.REFLECTION_CONE),
+            float(RHO_MAX), _metal_hint(sc, P), Sp, Sq, cone_s, Rp, Rq, cone_r, Dp, Dq)
+    # ρ per point, then the layer's lobe weights and natural cones at that ρ (the model's own
+    # functions), then the layer's inputs
+    rho = np.empty(P)
+    _nb_single_layer_rho(*args, rho)
+    c = lambda a: np.ascontiguousarray(np.broadcast_to(a, (P,)), dtype=np.float64)  # noqa: E731
+    color, st, rt = np.empty((P, 3)), np.empty((P, 3)), np.empty((P, 3))
+    sv = np.empty((P, 9))
+    flags = np.empty((P, 1), dtype=np.bool_)
+    _nb_single_layer_fit(*args, c(K.reflection_weight(rho)), c(K.specular_cone_degrees(rho)),
+                         c(K.reflection_cone_degrees(rho)), color, st, rt, sv, flags)
+    dropped.flag("diffuse_under_metal", flags[:, 0])
     params = SmitsParams(
-        color=np.clip(color, 0, 1), roughness=np.clip(rho, 0, 1), metallic=metal.astype(np.float64), diffuse_scale=ds,
-        specular_scale=spec_scale, reflection_scale=refl_scale, specular_tint=np.clip(spec_tint, 0, None),
-        reflection_tint=np.clip(refl_tint, 0, None), specular_size=size_s, reflection_size=size_r,
-        fresnel_normal_scale=np.where(metal, 1.0, fns), fresnel_grazing_scale=fgs)
+        color=color, roughness=sv[:, 0].copy(), metallic=sv[:, 1].copy(), diffuse_scale=sv[:, 2].copy(),
+        specular_scale=sv[:, 3].copy(), reflection_scale=sv[:, 4].copy(), specular_tint=st, reflection_tint=rt,
+        specular_size=sv[:, 5].copy(), reflection_size=sv[:, 6].copy(), fresnel_normal_scale=sv[:, 7].copy(),
+        fresnel_grazing_scale=sv[:, 8].copy())
     out = Stack([Layer(params)], emissive_color=desc["emission"], opacity=np.clip(desc["opacity"], 0, 1))
     through = _lum(desc["trans"]) > 1e-3
     if np.any(through):
         # transmitted light: the one-layer network made from the OpenPBR fit (it has transmission)
         sel = np.flatnonzero(through)
-        opbr = smits_to_openpbr(_subset_stack(src, sel, P))[0] if openpbr is None else _subset_openpbr(openpbr, sel)
+        opbr = smits_to_openpbr(_subset_stack(fs.src, sel, P))[0] if openpbr is None else _subset_openpbr(openpbr, sel)
         t_stack, t_drop = openpbr_to_smits(opbr)
         out = _splice_layer(out, t_stack, sel, P)
         for name in t_drop:

@@ -23,6 +23,9 @@ import numba as _nb
 import numpy as np
 
 ALPHA_MIN = 1e-4
+#: compiled table lookups: numpy's division semantics and no exception paths (they inline into the
+#: converters' per-point kernels)
+_NJF = dict(cache=True, nogil=True, error_model="numpy")
 _EPS = 1e-12
 
 __all__ = [
@@ -78,9 +81,27 @@ def ior_to_f0(eta):
     return ((eta - 1.0) / (eta + 1.0)) ** 2
 
 
-def f0_to_ior(f0):
-    s = np.sqrt(np.clip(f0, 0.0, 0.999999))
+@_nb.njit(**_NJF)
+def _nb_f0_to_ior(f0):
+    """:func:`f0_to_ior` of one value."""
+    s = math.sqrt(min(max(f0, 0.0), 0.999999))
     return (1.0 + s) / (1.0 - s)
+
+
+@_nb.njit(**_NJF)
+def _nb_f0_to_ior_points(f0, out):
+    for i in range(f0.shape[0]):
+        out[i] = _nb_f0_to_ior(f0[i])
+
+
+def f0_to_ior(f0):
+    """Relative IOR of a dielectric with normal-incidence reflectance ``f0`` (clamped to
+    [0, 0.999999]); the inverse of :func:`ior_to_f0`."""
+    a = np.asarray(f0, dtype=np.float64)
+    flat = np.ascontiguousarray(a).ravel()
+    out = np.empty_like(flat)
+    _nb_f0_to_ior_points(flat, out)
+    return out.reshape(a.shape)[()]
 
 
 def fresnel_dielectric(cos_i, eta):
@@ -338,7 +359,7 @@ def _avg_table():
     return 2.0 * np.sum(e * (_GL_MU * _GL_W)[:, None], axis=0)
 
 
-@_nb.njit(cache=True, nogil=True)
+@_nb.njit(**_NJF)
 def _nb_lerp(x, lo, hi, n):
     """(index, fraction) of ``x`` on the uniform axis of ``n`` nodes from ``lo`` to ``hi``."""
     if x < lo:
@@ -354,31 +375,51 @@ def _nb_lerp(x, lo, hi, n):
     return i, f - i
 
 
-@_nb.njit(cache=True, nogil=True)
+@_nb.njit(**_NJF)
+def _nb_diel_coords(nr, ns, rough, eta):
+    """(j, fj, k, fk): the roughness and √F0 coordinates of a point on the albedo table of
+    :func:`diel_albedo` (``nr`` roughness and ``ns`` √F0 nodes; η < 1 is read as 1/η)."""
+    e = eta
+    if e < 1.0:
+        e = 1.0 / max(e, 1e-6)
+    sf0 = math.sqrt(((e - 1.0) / (e + 1.0)) ** 2)
+    s_hi = (ns - 2) / (ns - 1)
+    if sf0 > s_hi:
+        sf0 = s_hi
+    j, fj = _nb_lerp(rough, 0.0, 1.0, nr)
+    k, fk = _nb_lerp(sf0, 0.0, 1.0, ns)
+    return j, fj, k, fk
+
+
+@_nb.njit(**_NJF)
+def _nb_diel_at(T, mu, j, fj, k, fk):
+    """diel_albedo at view cosine ``mu`` for table coordinates from :func:`_nb_diel_coords`."""
+    i, fi = _nb_lerp(abs(mu), 0.0, 1.0, T.shape[0])
+    return _nb_diel_cell(T, i, fi, j, fj, k, fk)
+
+
+@_nb.njit(**_NJF)
+def _nb_diel_cell(T, i, fi, j, fj, k, fk):
+    """diel_albedo at the table coordinates (i, fi) of μ and (j, fj, k, fk) of the point."""
+    acc = 0.0
+    for di in range(2):
+        wi_ = fi if di else 1.0 - fi
+        for dj in range(2):
+            wj = fj if dj else 1.0 - fj
+            for dk in range(2):
+                wk = fk if dk else 1.0 - fk
+                acc += wi_ * wj * wk * T[i + di, j + dj, k + dk]
+    return acc
+
+
+@_nb.njit(**_NJF)
 def _nb_diel_albedo(T, mu, rough, eta, out):
     """out[p, q] = diel_albedo(mu[q], rough[p], eta[p]) (trilinear on the uniform-axis table)."""
     nm, nr, ns = T.shape
     for p in range(rough.shape[0]):
-        e = eta[p]
-        if e < 1.0:
-            e = 1.0 / max(e, 1e-6)
-        sf0 = math.sqrt(((e - 1.0) / (e + 1.0)) ** 2)
-        s_hi = (ns - 2) / (ns - 1)
-        if sf0 > s_hi:
-            sf0 = s_hi
-        j, fj = _nb_lerp(rough[p], 0.0, 1.0, nr)
-        k, fk = _nb_lerp(sf0, 0.0, 1.0, ns)
+        j, fj, k, fk = _nb_diel_coords(nr, ns, rough[p], eta[p])
         for q in range(mu.shape[0]):
-            i, fi = _nb_lerp(abs(mu[q]), 0.0, 1.0, nm)
-            acc = 0.0
-            for di in range(2):
-                wi_ = fi if di else 1.0 - fi
-                for dj in range(2):
-                    wj = fj if dj else 1.0 - fj
-                    for dk in range(2):
-                        wk = fk if dk else 1.0 - fk
-                        acc += wi_ * wj * wk * T[i + di, j + dj, k + dk]
-            out[p, q] = acc
+            out[p, q] = _nb_diel_at(T, mu[q], j, fj, k, fk)
 
 
 def diel_albedo_nodes(mu_nodes, roughness, eta):
@@ -431,12 +472,58 @@ _GL_MU = 0.5 * (_GL_X + 1.0)
 _GL_W = 0.5 * _GL_W
 
 
+@_nb.njit(**_NJF)
+def _nb_interp_at(x, xb, xo, fb, fo, n, sb, so):
+    """``np.interp(x, xp, fp)`` for one value, ``xp = xb[xo:xo + n]``, ``fp = fb[fo:fo + n]`` (the
+    same arithmetic as numpy's: ends held, exact at nodes). ``sb[so:so + n - 1]``: the cells'
+    slopes computed as numpy's, (fp[j + 1] − fp[j])/(xp[j + 1] − xp[j]), or ``so`` < 0 to compute
+    them here."""
+    if x > xb[xo + n - 1]:
+        return fb[fo + n - 1]
+    if x < xb[xo]:
+        return fb[fo]
+    j = -1                             # the last j with xp[j] <= x (xp increasing), without branches
+    for t in range(n):
+        j += 1 if xb[xo + t] <= x else 0
+    if j == n - 1 or xb[xo + j] == x:
+        return fb[fo + j]
+    if so >= 0:
+        slope = sb[so + j]
+    else:
+        slope = (fb[fo + j + 1] - fb[fo + j]) / (xb[xo + j + 1] - xb[xo + j])
+    res = slope * (x - xb[xo + j]) + fb[fo + j]
+    if math.isnan(res):
+        res = slope * (x - xb[xo + j + 1]) + fb[fo + j + 1]
+        if math.isnan(res) and fb[fo + j] == fb[fo + j + 1]:
+            res = fb[fo + j]
+    return res
+
+
+@_nb.njit(**_NJF)
+def _nb_interp(x, xp, fp):
+    """``np.interp(x, xp, fp)`` for one value."""
+    return _nb_interp_at(x, xp, 0, fp, 0, xp.shape[0], fp, -1)
+
+
+@_nb.njit(**_NJF)
+def _nb_ggx_albedo_avg(R, A, r):
+    """:func:`ggx_albedo_avg` of one roughness (``R``, ``A``: the roughness axis and :func:`_avg_table`)."""
+    return _nb_interp(min(max(r, R[0]), R[R.shape[0] - 1]), R, A)
+
+
+@_nb.njit(**_NJF)
+def _nb_ggx_albedo_avg_points(R, A, r, out):
+    for p in range(r.shape[0]):
+        out[p] = _nb_ggx_albedo_avg(R, A, r[p])
+
+
 def ggx_albedo_avg(roughness):
     """Cosine-weighted hemispherical average 2∫E(μ)μ dμ, (N,) (32-point Gauss–Legendre in μ of the
     bilinear table, which is linear in roughness between the table's nodes: see :func:`_avg_table`)."""
-    r = np.asarray(roughness, dtype=np.float64).ravel()
-    A = _avg_table()
-    return np.interp(np.clip(r, _R[0], _R[-1]), _R, A)
+    r = np.ascontiguousarray(np.asarray(roughness, dtype=np.float64).ravel())
+    out = np.empty(r.shape[0])
+    _nb_ggx_albedo_avg_points(_R, _avg_table(), r, out)
+    return out
 
 
 def fresnel_avg(fresnel_of_mu, n):

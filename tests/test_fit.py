@@ -17,7 +17,7 @@ from converters.standard_surface import StandardSurfaceParams  # noqa: E402
 from converters import microfacet as mf  # noqa: E402
 from usdsmits.model import layout as LY  # noqa: E402
 from converters.preview_surface import PreviewSurfaceParams  # noqa: E402
-from usdsmits import Layer, SmitsError, SmitsParams, Stack  # noqa: E402
+from usdsmits import Layer, LobeSet, SmitsError, SmitsParams, Stack  # noqa: E402
 
 
 def test_tables_load_and_are_small():
@@ -449,3 +449,251 @@ def test_single_layer_fit_survives_texture_filtering():
     assert np.all(e <= np.maximum(at[1:], at[:-1]) + 0.03), (e, at)
     for name in ("specular_scale", "reflection_scale", "specular_size", "reflection_size"):
         assert np.max(b[name]) < 12, (name, np.max(b[name]))
+
+
+# ----------------------------------------------------------------------------- compiled fits vs the numpy reference
+
+_REFERENCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data", "fit_reference.npz")
+_REFERENCE_CASES = ("painted_metal", "one_layer", "over_coat", "metal_lacquer", "three_over", "four_mixed",
+                    "smits_params", "lobeset")
+_LOBE_FIELDS = ("cperp", "cpar", "normal", "tangent", "p_t", "p_b", "eta", "fresnel_p")
+_LAYER_VECTORS = ("normal", "tangent", "diffuse_normal")
+
+
+class _Packed:
+    """The reference fixture: named arrays packed into a few buffers (``files``, ``[key]``)."""
+
+    def __init__(self, path):
+        import json
+
+        with np.load(path) as z:
+            self._meta = json.loads(str(z["index"]))
+            self._bufs = {k: z[k] for k in ("f32", "f64", "u8")}
+        self.files = list(self._meta)
+
+    def __getitem__(self, key):
+        kind, a, b = self._meta[key][:3]
+        if kind == "str":
+            return np.asarray(a)
+        if kind == "strs":
+            return np.asarray(a, dtype=str)
+        v = self._bufs[kind][a:b].reshape(self._meta[key][3])
+        return v.astype(bool) if kind == "u8" else v
+
+
+def _pack(arrays, path):
+    import json
+
+    meta, bufs, size = {}, {"f32": [], "f64": [], "u8": []}, {"f32": 0, "f64": 0, "u8": 0}
+    for k, v in arrays.items():
+        v = np.asarray(v)
+        if v.dtype.kind == "U":
+            meta[k] = ("str", str(v), 0) if v.ndim == 0 else ("strs", v.tolist(), 0)
+            continue
+        kind = {"f": "f32" if v.dtype == np.float32 else "f64", "b": "u8"}[v.dtype.kind]
+        flat = v.astype({"f32": np.float32, "f64": np.float64, "u8": np.uint8}[kind]).ravel()
+        meta[k] = (kind, size[kind], size[kind] + flat.size, list(v.shape))
+        bufs[kind].append(flat)
+        size[kind] += flat.size
+    np.savez_compressed(path, index=json.dumps(meta),
+                        **{k: np.concatenate(b) if b else np.zeros(0) for k, b in bufs.items()})
+
+
+def _reference_source(z, name):
+    """(source, its collapsed LobeSet) of case ``name``: the collapse is stored too, so that the
+    fits are checked whatever the collapse's own arithmetic."""
+    from usdsmits.model.lobes import Lobe, LobeSet
+    from usdsmits.model.params import PARAM_SPECS
+
+    f = lambda key: np.asarray(z[f"{name}/{key}"])  # noqa: E731
+    has = lambda key: f"{name}/{key}" in z.files  # noqa: E731
+    layers = []
+    while has(f"layer{len(layers)}/mode"):
+        p = f"layer{len(layers)}/"
+        params = SmitsParams(**{s.name: f(p + s.name) if s.kind == "bool" else f(p + s.name).astype(np.float64)
+                                for s in PARAM_SPECS})
+        vec = {v: f(p + v).astype(np.float64) for v in _LAYER_VECTORS if has(p + v)}
+        layers.append(Layer(params, presence=f(p + "presence").astype(np.float64), mode=str(f(p + "mode")), **vec))
+    stack = Stack(layers, emissive_color=f("emissive_color").astype(np.float64),
+                  opacity=f("opacity").astype(np.float64))
+    lobes = {slot: Lobe(**{k: f(f"lobe{slot}/{k}").astype(np.float64) if has(f"lobe{slot}/{k}") else None
+                           for k in _LOBE_FIELDS})
+             for slot in range(2 * LY.SLOTS_PER_FACE) if has(f"lobe{slot}/cperp")}
+    ls = LobeSet(lobes, f("face_normal").astype(np.float64), dtype=np.float64,
+                 emission=f("lobes_emission").astype(np.float64), opacity=f("lobes_opacity").astype(np.float64))
+    kind = str(f("kind"))
+    return (ls if kind == "lobeset" else layers[0].params if kind == "params" else stack), ls
+
+
+def _fit_all(src, lobes, prepared):
+    s = F.prepare(src, lobes) if prepared else src
+    kw = {} if prepared else dict(lobes=lobes)
+    out = {"preview_storm": F.smits_to_preview(s, exact=True, masks=True, **kw),
+           "preview_ggx": F.smits_to_preview(s, exact=False, masks=True, **kw),
+           "openpbr": F.smits_to_openpbr(s, masks=True, **kw),
+           "standard_surface": F.smits_to_standard_surface(s, masks=True, **kw)}
+    if not isinstance(src, LobeSet):
+        # (the OpenPBR fit given: points with transmitted light would otherwise collapse their own
+        # stack, and the reference would depend on the collapse's arithmetic)
+        out["single_layer"] = F.smits_to_single_layer(s, openpbr=out["openpbr"][0], **kw)
+    return out
+
+
+def _fields_of(key, params):
+    import dataclasses
+
+    from usdsmits.model.params import PARAM_SPECS
+
+    if key == "single_layer":
+        got = {sp.name: getattr(params.layers[0].params, sp.name) for sp in PARAM_SPECS}
+        got.update(emissive_color=params.emissive_color, opacity=params.opacity)
+        return got
+    return {f.name: getattr(params, f.name) for f in dataclasses.fields(params) if f.init}
+
+
+
+@pytest.fixture(scope="module")
+def fit_reference():
+    return _Packed(_REFERENCE)
+
+
+@pytest.mark.parametrize("prepared", [False, True])
+@pytest.mark.parametrize("case", _REFERENCE_CASES)
+def test_compiled_fits_reproduce_the_numpy_reference(fit_reference, case, prepared):
+    """The forward fits, compiled per point, give the numbers of the numpy implementation they
+    replaced (commit c20f6e5, stored in tests/data/fit_reference.npz by :func:`_make_reference`):
+    every field of the UsdPreviewSurface (Storm and textbook), OpenPBR, Standard Surface and
+    one-layer Smits fits within 1e-9 relative (the compiled sums and the bisections' last steps
+    round differently), the same dropped features point by point, each fit alone and all through
+    one shared :func:`converters.fit.prepare`. Cases: 48 texels of the painted-metal example (five
+    layers, textured), random one- to four-layer stacks (over and coat layers, metals, partial
+    metallic, tints, cheats, anisotropy, transmission, thin, emission, opacity), a SmitsParams and
+    a bare LobeSet source (no stack scalars); inputs rounded to float32 so that they are stored
+    exactly, the collapse stored with them."""
+    z = fit_reference
+    src, lobes = _reference_source(z, case)
+    P = lobes.n_points
+    for key, (params, dropped) in _fit_all(src, lobes, prepared).items():
+        pre = f"{case}/out/{key}/"
+        if key == "single_layer":
+            assert list(z[pre + "dropped"]) == list(dropped), (key, dropped)
+        else:
+            ref_masks = {k[len(pre) + 5:] for k in z.files if k.startswith(pre + "mask/")}
+            for m in ref_masks | set(dropped):
+                got = np.broadcast_to(np.asarray(dropped.get(m, False)), (P,))
+                want = np.broadcast_to(z[pre + "mask/" + m] if m in ref_masks else np.asarray(False), (P,))
+                assert np.array_equal(got, want), (key, m, np.flatnonzero(got != want))
+        for name, v in _fields_of(key, params).items():
+            want = z[pre + name]
+            if isinstance(v, str):
+                assert v == str(want), (key, name)
+                continue
+            v = np.asarray(v)
+            assert v.shape == want.shape, (key, name, v.shape, want.shape)
+            if v.dtype == bool or want.dtype == bool:
+                assert np.array_equal(v, want), (key, name)
+            else:
+                np.testing.assert_allclose(v, want, rtol=1e-9, atol=1e-12, err_msg=f"{case} {key} {name}")
+
+
+def _make_reference(path=_REFERENCE):  # pragma: no cover - run by hand for an intended change of the fits
+    """Write the fixture of :func:`test_compiled_fits_reproduce_the_numpy_reference` from the
+    current fits (``python tests/test_fit.py``)."""
+    from pxr import Usd
+
+    from usdsmits.model.params import PARAM_SPECS
+    from usdsmits.patterns.points import ShadingPoints
+    from usdsmits.usd.material import read_material, smits_materials
+
+    rng = np.random.default_rng(20240611)
+
+    def layer(P, metal=None, coat=False, tint=False, aniso=False, trans=False, presence=True, k=0):
+        kw = dict(color=rng.uniform(0.02, 0.98, (P, 3)), roughness=rng.uniform(0.0, 1.0, P))
+        if coat:
+            kw.update(color=np.where(rng.random((P, 1)) < 0.7, 1.0, rng.uniform(0.6, 1.0, (P, 3))),
+                      roughness=rng.uniform(0.0, 0.3, P), transmission=1.0,
+                      transmission_color=np.where(rng.random((P, 1)) < 0.7, 1.0, rng.uniform(0.5, 1.0, (P, 3))))
+        else:
+            m = rng.random(P)
+            kw["metallic"] = np.where(m < 0.4, 0.0, np.where(m < 0.8, 1.0, rng.random(P))) if metal is None else metal
+        if rng.random() < 0.5:
+            kw.update(specular_scale=rng.uniform(0.3, 2.0, P), reflection_scale=rng.uniform(0.3, 2.0, P),
+                      specular_size=rng.uniform(0.5, 1.8, P), reflection_size=rng.uniform(0.5, 1.8, P),
+                      fresnel_normal_scale=rng.uniform(0.5, 2.0, P), fresnel_grazing_scale=rng.uniform(0.3, 1.2, P),
+                      diffuse_scale=rng.uniform(0.3, 1.5, P))
+        if tint:
+            kw.update(specular_tint=np.where(rng.random((P, 1)) < 0.5, 1.0, rng.uniform(0.3, 1.0, (P, 3))),
+                      reflection_tint=np.where(rng.random((P, 1)) < 0.5, 1.0, rng.uniform(0.3, 1.0, (P, 3))))
+        if aniso:
+            kw.update(anisotropy=np.where(rng.random(P) < 0.5, 0.0, rng.uniform(-0.8, 0.8, P)))
+        if trans and not coat:
+            kw.update(transmission=np.where(rng.random(P) < 0.5, 0.0, rng.random(P)),
+                      thin=rng.random(P) < 0.5, transmission_color=rng.uniform(0.2, 1.0, (P, 3)))
+        return Layer(SmitsParams(**kw), presence=rng.uniform(0.0, 1.0, P) if (presence and k) else 1.0,
+                     mode="coat" if coat else "over")
+
+    def stack(layers, P, em=False, op=False):
+        return Stack(layers, emissive_color=rng.uniform(0, 2, (P, 3)) * (rng.random((P, 1)) < 0.3) if em else (0, 0, 0),
+                     opacity=np.where(rng.random(P) < 0.3, rng.random(P), 1.0) if op else 1.0)
+
+    stage = Usd.Stage.Open(os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                                        "examples", "materials", "painted_metal.usda"))
+    graph = read_material(list(smits_materials(stage))[0]).compile()
+    P = 24
+    cases = [("painted_metal", graph.evaluate(ShadingPoints(st=rng.random((48, 2))))),
+             ("one_layer", stack([layer(P, tint=True, aniso=True, trans=True)], P, em=True, op=True)),
+             ("over_coat", stack([layer(P), layer(P, coat=True, k=1)], P)),
+             ("metal_lacquer", stack([layer(P, metal=np.ones(P), tint=True), layer(P, coat=True, k=1, presence=False)], P)),
+             ("three_over", stack([layer(P), layer(P, k=1, tint=True), layer(P, k=2)], P, op=True)),
+             ("four_mixed", stack([layer(P, trans=True), layer(P, k=1), layer(P, coat=True, k=2),
+                                   layer(P, k=3, aniso=True)], P, em=True)),
+             ("smits_params", Stack([layer(P, trans=True)])),
+             ("lobeset", stack([layer(P), layer(P, coat=True, k=1)], P))]
+    out = {}
+
+    class Z(dict):
+        files = property(lambda self: list(self.keys()))
+
+    def r32(v):
+        a = np.asarray(v)
+        return a if a.dtype.kind in "bU" else a.astype(np.float32)
+
+    for name, st in cases:
+        out[f"{name}/kind"] = np.asarray({"lobeset": "lobeset", "smits_params": "params"}.get(name, "stack"))
+        for i, ly in enumerate(st.layers):
+            for spec in PARAM_SPECS:
+                out[f"{name}/layer{i}/{spec.name}"] = r32(getattr(ly.params, spec.name))
+            out[f"{name}/layer{i}/presence"] = r32(ly.presence)
+            out[f"{name}/layer{i}/mode"] = np.asarray(ly.mode)
+            for v in _LAYER_VECTORS:
+                if getattr(ly, v) is not None:
+                    out[f"{name}/layer{i}/{v}"] = r32(getattr(ly, v))
+        out[f"{name}/emissive_color"] = r32(st.emissive_color)
+        out[f"{name}/opacity"] = r32(st.opacity)
+        out.update({f"{name}/face_normal": np.float32([[0, 0, 1]]), f"{name}/lobes_emission": np.zeros((1, 3), np.float32),
+                    f"{name}/lobes_opacity": np.ones(1, np.float32)})
+        z = Z(out)
+        z[f"{name}/kind"] = np.asarray("stack")
+        lobes = F.collapsed(_reference_source(z, name)[0])       # the collapse of the rounded stack, rounded
+        out[f"{name}/face_normal"] = r32(lobes.face_normal)
+        out[f"{name}/lobes_emission"] = r32(lobes.emission)
+        out[f"{name}/lobes_opacity"] = r32(lobes.opacity)
+        for slot, lobe in lobes.lobes.items():
+            for k in _LOBE_FIELDS:
+                if getattr(lobe, k) is not None:
+                    out[f"{name}/lobe{slot}/{k}"] = r32(getattr(lobe, k))
+        src, lobes = _reference_source(Z(out), name)
+        for key, (params, dropped) in _fit_all(src, lobes, False).items():
+            for field, v in _fields_of(key, params).items():
+                out[f"{name}/out/{key}/{field}"] = np.asarray(v)
+            if key == "single_layer":
+                out[f"{name}/out/{key}/dropped"] = np.array(dropped, dtype=str)
+            else:
+                for m, mask in dropped.items():
+                    out[f"{name}/out/{key}/mask/{m}"] = np.asarray(mask)
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    _pack(out, path)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    _make_reference()

@@ -323,10 +323,11 @@ def material_products(sources, material_index, st, position, width, height, supe
             sel = sel_all[b0:b0 + EVAL_BLOCK]
             stack, normal, sigma2 = _material_block(sources[mi], st[sel], position[sel], width, height, supersample)
             m = len(sel)
-            lobes = fit.collapsed(stack)
-            prev, _ = fit.smits_to_preview(stack, exact=False, lobes=lobes)
-            opbr, _ = fit.smits_to_openpbr(stack, lobes=lobes)
-            smits, _ = fit.smits_to_single_layer(stack, lobes=lobes, openpbr=opbr)
+            # one collapse, and the lobes' descriptors and the stack's scalars made once, for all three fits
+            src = fit.prepare(stack, lobes=fit.collapsed(stack))
+            prev, _ = fit.smits_to_preview(src, exact=False)
+            opbr, _ = fit.smits_to_openpbr(src)
+            smits, _ = fit.smits_to_single_layer(src, openpbr=opbr)
             part: dict[str, np.ndarray] = {}
             sparts: dict[str, str] = {}
             _fields(prev, m, "preview", part, sparts)
