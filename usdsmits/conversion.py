@@ -972,11 +972,13 @@ def _fit_group(jobs, mtlx_model, exact):
     n = len(jobs)
     for j in jobs:
         j.fitted = {}
-    # one collapse and one evaluation of the source on the error grid for every target
+    # one collapse (with its lobe descriptors and the stack's scalars) and one evaluation of the
+    # source on the error grid for every target
     lobes = fit.collapsed(stack)
+    prepared = fit.prepare(stack, lobes=lobes)
     source = fit.BatchValues(lobes, exact=exact)
     for target in jobs[0].targets:
-        params, masks = _fit_target(target, mtlx_model, stack, exact, masks=True, lobes=lobes)
+        params, masks = _fit_target(target, mtlx_model, prepared, exact, masks=True)
         errors = fit.conversion_errors_batch(source, params, exact=exact)
         dropped = _dropped_rows(masks, n)
         colors = _color_fields(params)
