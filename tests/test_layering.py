@@ -9,6 +9,7 @@ import usdsmits as us
 from usdsmits import Layer, Stack
 from usdsmits.model import layout as L
 from usdsmits.model.layering import CAPACITY, lobe_energy, merge_lobes
+from usdsmits.model.lobes import LobeSet
 
 from lobe_quadrature import total_albedo
 
@@ -204,3 +205,136 @@ def test_collapse_agrees_with_random_walk_reference(name):
             if sharp:
                 assert r["peak_error_deg"] <= PEAK_TOLERANCE_DEG, (deg, r["peak_error_deg"])
             assert r["l1"] <= L1_TOLERANCE, (deg, r["l1"])
+
+
+# --- the compiled per-point collapse -------------------------------------------------
+
+def _varying_stack(rng, n_layers, P):
+    """Per-point parameters, presence masks with exact 0s and 1s, bumped normals on some layers."""
+    layers = []
+    for i in range(n_layers):
+        params = us.SmitsParams(color=rng.uniform(0, 1, (P, 3)), roughness=rng.uniform(0, 1, P),
+                                metallic=rng.choice([0.0, 1.0, float(rng.uniform())]),
+                                transmission=rng.choice([0.0, 1.0, float(rng.uniform())]), thin=bool(rng.integers(2)),
+                                anisotropy=rng.uniform(-1, 1, P) if i % 3 == 1 else 0.0,
+                                anisotropy_rotation=rng.uniform(0, 1, P) if i % 3 == 1 else 0.0)
+        u = rng.uniform(size=P)
+        presence = np.where(u < 0.3, 0.0, np.where(u > 0.7, 1.0, rng.uniform(size=P)))
+        normal = None
+        if i % 2:
+            normal = rng.normal(scale=0.2, size=(P, 3))
+            normal[:, 2] = 1.0
+        layers.append(Layer(params, presence=1.0 if i == 0 else presence, mode=rng.choice(["over", "coat"]),
+                            normal=normal))
+    return Stack(layers)
+
+
+def _point(stack, i):
+    """The stack at point i alone (every per-point input taken at i)."""
+    def pick(v, color=False):
+        v = np.asarray(v)
+        return v[i] if (v.ndim == 2 or (v.ndim == 1 and not color)) and v.shape[0] > 1 else v
+    layers = []
+    for layer in stack.layers:
+        values = {name: pick(getattr(layer.params, name), name in ("color", "specular_tint", "reflection_tint",
+                                                                   "transmission_color"))
+                  for name in us.SmitsParams.field_names()}
+        layers.append(Layer(us.SmitsParams(**values), presence=pick(layer.presence), mode=layer.mode,
+                            normal=None if layer.normal is None else pick(layer.normal)))
+    return Stack(layers)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_collapse_is_pointwise(seed):
+    """A point's collapsed lobes depend only on that point: collapsing points one at a time gives
+    the lobes of collapsing them together (slots a point has no lobe in are black there)."""
+    rng = np.random.default_rng(100 + seed)
+    P = 9
+    stack = _varying_stack(rng, 2 + seed, P)
+    normal = rng.normal(scale=0.3, size=(P, 3)) + [0, 0, 1]
+    together = stack.collapse(normal=normal, dtype=np.float64)
+    wo = _directions(3, P, lower=True)
+    wi = _directions(4, P, lower=True)
+    f_together = us.eval_bsdf(together, wo, wi)
+    for i in range(P):
+        alone = _point(stack, i).collapse(normal=normal[i], dtype=np.float64)
+        for s in range(L.N_SLOTS):
+            if alone.slot_row[s] >= 0:
+                assert together.slot_row[s] >= 0
+                ra, rt = alone.slot_row[s], together.slot_row[s]
+                np.testing.assert_array_equal(together.F[rt:rt + L.FIELDS_PER_SLOT, i],
+                                              alone.F[ra:ra + L.FIELDS_PER_SLOT, 0])
+                fa, ft = alone.slot_frame[s], together.slot_frame[s]
+                np.testing.assert_array_equal(together.F[ft:ft + L.FRAME_ROWS, i], alone.F[fa:fa + L.FRAME_ROWS, 0])
+            elif together.slot_row[s] >= 0:
+                rt = together.slot_row[s]
+                assert not np.any(together.F[rt:rt + 6, i])  # black here
+        np.testing.assert_allclose(f_together[i], us.eval_bsdf(alone, wo[i], wi[i])[0], rtol=1e-9, atol=1e-12)
+
+
+def test_absent_layer_at_a_point_is_the_stack_without_it():
+    """Where a layer's presence is 0 the collapse is that of the stack without the layer."""
+    rng = np.random.default_rng(7)
+    P = 12
+    stack = _varying_stack(rng, 5, P)
+    mask = np.arange(P) % 3 == 0
+    k = 2
+    layers = list(stack.layers)
+    layers[k] = Layer(layers[k].params, presence=np.where(mask, 0.0, layers[k].presence), mode=layers[k].mode,
+                      normal=layers[k].normal)
+    with_layer = Stack(layers).collapse(dtype=np.float64)
+    without = Stack(layers[:k] + layers[k + 1:]).collapse(dtype=np.float64)
+    wo = _directions(5, P, lower=True)
+    wi = _directions(6, P, lower=True)
+    np.testing.assert_array_equal(us.eval_bsdf(with_layer, wo, wi)[mask], us.eval_bsdf(without, wo, wi)[mask])
+
+
+def test_shared_input_arrays_and_copies_collapse_alike():
+    """Layers that share the stack's normal and tangent arrays (as the material evaluator
+    gives them) collapse as if each had its own copy."""
+    rng = np.random.default_rng(3)
+    P = 20
+    n = rng.normal(scale=0.3, size=(P, 3)) + [0, 0, 1]
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    t = np.cross(n, [0.0, 1.0, 0.0])
+    params = [PAINT.replace(color=rng.uniform(0, 1, (P, 3))), COPPER, LACQUER]
+
+    def stack(shared):
+        return Stack([Layer(p, presence=1.0 if i == 0 else 0.5, mode="coat" if i == 2 else "over",
+                            normal=n if shared else n.copy(), tangent=t if shared else t.copy(),
+                            diffuse_normal=n if shared else n.copy())
+                      for i, p in enumerate(params)])
+    a = stack(True).collapse(normal=n, tangent=t, dtype=np.float64)
+    b = stack(False).collapse(normal=n.copy(), tangent=t.copy(), dtype=np.float64)
+    np.testing.assert_array_equal(a.F, b.F)
+    np.testing.assert_array_equal(a.slot_row, b.slot_row)
+
+
+def test_lobe_objects_and_dtypes_of_a_collapse():
+    """``.lobes`` holds float64 Lobe objects whatever the kernels' dtype; astype repacks."""
+    stack = ACCURACY_STACKS["matte spray (0.5) over lacquered bumped copper"]
+    f32 = stack.collapse()
+    f64 = stack.collapse(dtype=np.float64)
+    assert f32.F.dtype == np.float32 and f64.F.dtype == np.float64
+    assert sorted(f32.lobes) == sorted(f64.lobes) == [s for s in range(L.N_SLOTS) if f64.slot_row[s] >= 0]
+    for s, lobe in f64.lobes.items():
+        other = f32.lobes[s]
+        for name in ("cperp", "cpar", "normal", "tangent", "p_t", "p_b", "eta", "fresnel_p"):
+            x, y = getattr(lobe, name), getattr(other, name)
+            assert (x is None) == (y is None), (s, name)
+            if x is not None:
+                assert np.asarray(x).dtype == np.float64
+                np.testing.assert_array_equal(x, y)
+    np.testing.assert_array_equal(f32.astype(np.float64).F, f64.F)
+    _same_bsdf(LobeSet(f64.lobes, f64.face_normal, dtype=np.float64), f64, rtol=1e-12)
+
+
+def test_collapse_reports_bad_vectors():
+    with pytest.raises(us.SmitsError, match="^normal: zero-length vector"):
+        Stack([Layer(PAINT)]).collapse(normal=(0.0, 0.0, 0.0))
+    with pytest.raises(us.SmitsError, match=r"^layers\[1\]\.tangent: NaN or infinite"):
+        Stack([Layer(PAINT), Layer(COPPER, tangent=(np.nan, 0.0, 0.0))]).collapse()
+    with pytest.raises(us.SmitsError, match=r"layers\[0\]\.normal: expected \(3,\) or \(N, 3\)"):
+        Stack([Layer(PAINT, normal=(0.0, 1.0))]).collapse()
+    with pytest.raises(us.SmitsError, match="do not broadcast"):
+        Stack([Layer(PAINT.replace(roughness=np.zeros(3))), Layer(COPPER, presence=np.zeros(4))]).collapse()

@@ -5,7 +5,43 @@ returns one :class:`~usdsmits.model.lobes.LobeSet` with at most 1 diffuse,
 2 specular and 2 reflection lobes per side (reflected, transmitted) and face,
 whatever the number of layers, so lighting cost does not grow with layers.
 
-Public: :class:`Layer`, :class:`Stack`, :data:`CAPACITY`, :func:`merge_lobes`.
+How the collapse runs
+---------------------
+One compiled pass over the points (numba, ``nogil``, cached), the layers looped
+inside; no Python objects per lobe. ``Stack.collapse`` packs every layer's
+validated, broadcast inputs (the :class:`~usdsmits.model.params.SmitsParams`
+fields, presence, the optional normals) into one buffer
+(:func:`~usdsmits.model.lobes.pack_entries`: inputs shared by all points are
+stored once, arrays given to several layers once) and calls
+:func:`_collapse_points`. Per point:
+
+1. each layer's six front lobes come from
+   :func:`~usdsmits.model.lobes.layer_point` (computed once per call for a layer
+   whose parameters do not vary, then given the point's frame); the back face has
+   the same lobes with η inverted;
+2. ``over``: α·L + (1 − α)·below, slot by slot within a category (:func:`_over`);
+   ``coat``: the paths of :func:`_coat` through the interaction table, then back to
+   capacity; then blended by presence. A layer whose presence is 0 at a point is
+   skipped there (the result is what is below, exactly) and one whose presence is 1
+   replaces what is below;
+3. :func:`_to_capacity`: each category sorted sharpest first and, while over
+   capacity, the two lobes closest in cone angle merged (energy-weighted, total
+   energy kept). Lobes with no color at the point take no slot.
+
+Lobes are records of a flat work array (colors, exponents, η, Fresnel exponent,
+frame, cached cone angles); lists hold record addresses, so sorting and passing
+lists on moves no data. Each point's lobes go to a full layout (every slot with
+its own frame rows); after the pass, the slots that hold a lobe at some point are
+kept, slots whose frames agree wherever both hold a lobe share frame rows, and the
+field array of :mod:`usdsmits.model.layout` is copied out. A point's lobes depend
+only on that point's inputs: a slot that is occupied elsewhere in the batch is
+black at a point where the point has no lobe for it.
+
+The :class:`~usdsmits.model.lobes.Lobe` objects of ``LobeSet.lobes`` (float64) are
+made when first read (a float32 collapse runs again in float64 for them).
+
+Public: :class:`Layer`, :class:`Stack`, :data:`CAPACITY`, :func:`merge_lobes`,
+:func:`lobe_energy` (the collapse's merge and energy on Lobe objects).
 """
 
 from __future__ import annotations
@@ -13,6 +49,7 @@ from __future__ import annotations
 import math
 import warnings
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Any, Sequence
 
 import numba
@@ -103,7 +140,12 @@ class Stack:
 
 from usdsmits.model import constants as K  # noqa: E402
 from usdsmits.model import layout as LY  # noqa: E402
-from usdsmits.model.lobes import Lobe, LobeSet, as_unit_vectors, layer_lobes, _n_points  # noqa: E402
+from usdsmits.model import lobes as LB  # noqa: E402
+from usdsmits.model.lobes import (  # noqa: E402
+    CAT_D, CAT_S, CAT_R, CAT_TD, CAT_TS, CAT_TR, N_CATS, N_REC, R_CPERP, R_CPAR, R_PT, R_PB, R_ETA,
+    R_FP, R_N, R_T, R_SCRATCH, R_CONE, R_CT, R_CB, R_CF, Lobe, LobeSet, _n_points, entry_table,
+    exponent_to_cone, cone_to_exponent, layer_colors, set_frames, layer_angle, orthonormal_tangent,
+    pack_entries, unmanaged)
 
 #: Lobe categories per face: reflected diffuse/specular/reflection, transmitted ditto.
 CATEGORIES = ("D", "S", "R", "TD", "TS", "TR")
@@ -111,372 +153,935 @@ CATEGORIES = ("D", "S", "R", "TD", "TS", "TR")
 CAPACITY = {"D": 1, "S": 2, "R": 2, "TD": 1, "TS": 2, "TR": 2}
 _SLOTS = {"D": (LY.DIFFUSE,), "S": LY.SPECULAR, "R": LY.REFLECTION, "TD": (LY.TRANSMITTED_DIFFUSE,),
           "TS": LY.TRANSMITTED_SPECULAR, "TR": LY.REFRACTION}
-_CATEGORY_OF_SLOT = {slot: cat for cat, slots in _SLOTS.items() for slot in slots}
+_CAT_ID = {name: k for k, name in enumerate(CATEGORIES)}
+assert all(_SLOTS[c][0] == LB.CAT_FIRST_SLOT[k] for k, c in enumerate(CATEGORIES))
+_CAP = (1, 2, 2, 1, 2, 2)
 #: Sharpness class: diffuse 0, specular 1, sharp (reflection/refraction) 2. An
 #: interaction's result has the smallest class of its operands (DESIGN §4 table).
-_CLASS = {"D": 0, "S": 1, "R": 2, "TD": 0, "TS": 1, "TR": 2}
-_REFLECTED = ("D", "S", "R")
-_TRANSMITTED = ("TD", "TS", "TR")
-_LN10 = float(np.log(1.0 / K.CONE_PEAK_FRACTION))
+_CLASS = (0, 1, 2, 0, 1, 2)
+_LN10 = LB._LN10
 _DIFFUSE_AVG2 = (20.0 / 21.0) ** 2
-_LUM = tuple(float(x) for x in K.LUMINANCE_REC709)
+_LUM0, _LUM1, _LUM2 = LB._LUM
+_MAX_SIN2 = float(K.MAX_COAT_SIN2_HALF)
+#: Lobes one category can gather in a coat before it is brought back to capacity: the coat's
+#: own (≤ 2) plus 5 lobes down × 3 below × 5 up (the back face of a coat).
+_MAXN = 80
+#: Records one layer of one point may create: two coats' copies, paths and merges (≤ 125 for
+#: the front face, ≤ 185 for the back) and two blends by presence (≤ 20).
+_POOL = 512
+# The working lists of the per-point collapse: entry _at(b, c, j) of LA is the address in W of
+# lobe j of category c of list b, C[b·6 + c] the count.
+_FRONT, _BACK, _TMP, _LF, _LB, _NF, _NB, _N_LISTS = 0, 1, 2, 3, 4, 5, 6, 7
+_jit = dict(cache=True, nogil=True, error_model="numpy")
+#: The full layout the collapse fills before compacting it: face normal rows, then per slot
+#: 6 frame rows and its fields; then one row per slot for transmitted highlights' Fresnel
+#: exponents. Rows are padded (a row length of a power of two puts a point's rows in one
+#: cache set).
+_SLOT_ROWS = LY.FRAME_ROWS + LY.FIELDS_PER_SLOT
+_FULL_ROWS = LY.FACE_ROWS + LY.N_SLOTS * _SLOT_ROWS + LY.N_SLOTS
+_PAD = 16
+_LOG_P_MIN = LB.highlight_tables().log_p_min
+_LOG_P_STEP = LB.highlight_tables().log_p_step
+_A_LOG_P_MIN = LB.anisotropic_table().log_p_min
+_A_ZETA_A = LB.anisotropic_table().zeta_a
+_A_ZETA_L = LB.anisotropic_table().zeta_l
+_A_ZETA_STEP = LB.anisotropic_table().zeta_step
+_TWO_LN10 = 2.0 * math.log(10.0)
+_EMPTY_COORD = (math.log(LB.P_EMPTY) - _LOG_P_MIN) / _LOG_P_STEP
+_inline = dict(cache=True, nogil=True, error_model="numpy", inline="always")  # tiny helpers only
 
 
-def _average_color(lobe: Lobe, cat: str) -> np.ndarray:
-    """Cosine-weighted hemispherical average color of a lobe (P, 3).
+@numba.njit(**_inline)
+def _full_row(s):
+    return LY.FACE_ROWS + s * _SLOT_ROWS
 
-    Transmitted highlights seen from inside a solid (η < 1) only pass within
-    the critical cone: a cosine-weighted share η² of the hemisphere; the rest
-    is totally reflected.
+
+@numba.njit(**_inline)
+def _extra_row(s):
+    return LY.FACE_ROWS + LY.N_SLOTS * _SLOT_ROWS + s
+
+
+@numba.njit(**_inline)
+def _at(b, c, j):
+    """Entry j of category c of list b (lists hold record addresses in ``W``)."""
+    return (b * N_CATS + c) * _MAXN + j
+
+
+@numba.njit(**_inline)
+def _avg(cat, W, a, q):
+    """Component q of the cosine-weighted hemispherical average color of the lobe at ``a``.
+
+    Transmitted highlights seen from inside a solid (η < 1) only pass within the critical
+    cone: a cosine-weighted share η² of the hemisphere; the rest is totally reflected.
     """
-    if cat == "D":
-        return lobe.cperp * _DIFFUSE_AVG2 + lobe.cpar
-    if cat == "TD":
-        return lobe.cperp
-    avg = lobe.cperp + (lobe.cpar - lobe.cperp) / 21.0
-    if cat in ("TS", "TR"):
-        avg = avg * np.minimum(lobe.eta, 1.0)[:, None] ** 2
-    return avg
+    cp = W[a + R_CPERP + q]
+    cq = W[a + R_CPAR + q]
+    if cat == CAT_D:
+        return cp * _DIFFUSE_AVG2 + cq
+    if cat == CAT_TD:
+        return cp
+    v = cp + (cq - cp) / 21.0
+    if cat >= CAT_TS:
+        e = min(W[a + R_ETA], 1.0)
+        v = v * (e * e)
+    return v
 
 
-def _trapped_reflectance(t_up: dict, P) -> np.ndarray:
-    """Share of diffuse light from below that a coat sends back down (P, 3):
-    its totally reflected part (outside the critical cone)."""
-    out = np.zeros((P, 3))
-    for cat in ("TS", "TR"):
-        for lobe in t_up[cat]:
-            full = lobe.cperp + (lobe.cpar - lobe.cperp) / 21.0
-            out += full * (1.0 - np.minimum(lobe.eta, 1.0)[:, None] ** 2)
-    return out
-
-
-def lobe_energy(lobe: Lobe, cat: str) -> np.ndarray:
-    """View-independent energy (luminance of the average color), (P,)."""
-    return K.luminance(_average_color(lobe, cat))
-
-
-def _sin2(lobe: Lobe, cat: str):
-    """sin²(c/2) along tangent and bitangent of a highlight lobe."""
-    p_b = lobe.p_b if cat in ("S", "R") else lobe.p_t
-    return np.minimum(_LN10 / lobe.p_t, 1.0), np.minimum(_LN10 / p_b, 1.0)
-
-
-def _cone_degrees(p):
-    return K.exponent_to_cone(p)
-
-
-def _sharpness_key(lobe: Lobe, cat: str) -> float:
-    if cat in ("D", "TD"):
-        return 0.0
-    p_b = lobe.p_b if cat in ("S", "R") else lobe.p_t
-    return float(np.mean(_cone_degrees(np.sqrt(lobe.p_t * p_b))))
-
-
-def _unit(v):
-    length = np.linalg.norm(v, axis=-1, keepdims=True)
-    return v / np.where(length > 1e-12, length, 1.0)
-
-
-#: _average_color's cases, by category, for the compiled combine
-_AVG_KIND = {"D": 0, "TD": 1, "S": 2, "R": 2, "TS": 3, "TR": 3}
-
-
-@numba.njit(cache=True, nogil=True)
-def _nb_avg_lum(kind, cp, cq, eta, i):
-    """luminance(_average_color(lobe, cat)) at point i (kind from :data:`_AVG_KIND`)."""
-    lum = 0.0
-    for c in range(3):
-        if kind == 0:
-            v = cp[i, c] * _DIFFUSE_AVG2 + cq[i, c]
-        elif kind == 1:
-            v = cp[i, c]
-        else:
-            v = cp[i, c] + (cq[i, c] - cp[i, c]) / 21.0
-        lum += _LUM[c] * v
-    if kind == 3:
-        e = min(eta[i], 1.0)
+@numba.njit(**_inline)
+def _energy(cat, W, a):
+    """View-independent energy of a lobe: luminance of its average color (DESIGN §3)."""
+    cp0, cp1, cp2 = W[a + R_CPERP], W[a + R_CPERP + 1], W[a + R_CPERP + 2]
+    cq0, cq1, cq2 = W[a + R_CPAR], W[a + R_CPAR + 1], W[a + R_CPAR + 2]
+    if cat == CAT_D:
+        return (_LUM0 * (cp0 * _DIFFUSE_AVG2 + cq0) + _LUM1 * (cp1 * _DIFFUSE_AVG2 + cq1)
+                + _LUM2 * (cp2 * _DIFFUSE_AVG2 + cq2))
+    if cat == CAT_TD:
+        return _LUM0 * cp0 + _LUM1 * cp1 + _LUM2 * cp2
+    lum = (_LUM0 * (cp0 + (cq0 - cp0) / 21.0) + _LUM1 * (cp1 + (cq1 - cp1) / 21.0)
+           + _LUM2 * (cp2 + (cq2 - cp2) / 21.0))
+    if cat >= CAT_TS:
+        e = min(W[a + R_ETA], 1.0)
         lum *= e * e
     return lum
 
 
-@numba.njit(cache=True, nogil=True)
-def _nb_cone(p):
-    s2 = _LN10 / p
-    s2 = min(max(s2, 0.0), 1.0)
-    return math.degrees(2.0 * math.asin(math.sqrt(s2)))
+@numba.njit(**_inline)
+def _alive(W, a):
+    return (W[a] > 0.0 or W[a + 1] > 0.0 or W[a + 2] > 0.0 or W[a + 3] > 0.0 or W[a + 4] > 0.0
+            or W[a + 5] > 0.0)
 
 
-@numba.njit(cache=True, nogil=True)
-def _nb_exponent(cone):
-    h = math.radians(cone) * 0.5
-    s = math.sin(h)
-    return _LN10 / (s * s)
+@numba.njit(**_inline)
+def _alloc(st):
+    """A new record of the current pool (``st``: next address, end of the pool, overflow flag)."""
+    a = st[0]
+    if a >= st[1]:
+        st[2] = 1
+        return st[1]  # the spare record past the pool: results are wrong, the caller raises
+    st[0] = a + N_REC
+    return a
 
 
-@numba.njit(cache=True, nogil=True)
-def _nb_combine(kind, ap, aq, an, at, a_eta, bp, bq, bn, bt, b_eta, wa, wb, cp, cq, nn, tt, k):
-    """Colors, energy share k, normal and tangent of wa·a + wb·b (see :func:`_combine`)."""
-    for i in range(cp.shape[0]):
-        ea = wa[i] * _nb_avg_lum(kind, ap, aq, a_eta, i)
-        eb = wb[i] * _nb_avg_lum(kind, bp, bq, b_eta, i)
-        tot = ea + eb
-        if tot > 0.0:
-            ki = ea / tot
-        elif wa[i] + wb[i] > 0:
-            ki = wa[i] / max(wa[i] + wb[i], 1e-300)
-        else:
-            ki = 0.5
-        k[i] = ki
-        for c in range(3):
-            cp[i, c] = wa[i] * ap[i, c] + wb[i] * bp[i, c]
-            cq[i, c] = wa[i] * aq[i, c] + wb[i] * bq[i, c]
-            nn[i, c] = ki * an[i, c] + (1.0 - ki) * bn[i, c]
-        _nb_unit_row(nn, i)
-        d = 0.0
-        for c in range(3):
-            tt[i, c] = ki * at[i, c] + (1.0 - ki) * bt[i, c]
-            d += tt[i, c] * nn[i, c]
-        for c in range(3):
-            tt[i, c] -= d * nn[i, c]
-        _nb_unit_row(tt, i)
+@numba.njit(**_inline)
+def _free_last(st, a):
+    if a + N_REC == st[0]:
+        st[0] = a
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
-def _nb_unit_row(v, i):
-    """Row i of v divided by its length where that is above 1e-12 (as :func:`_unit`)."""
-    n = math.sqrt(v[i, 0] * v[i, 0] + v[i, 1] * v[i, 1] + v[i, 2] * v[i, 2])
-    if n > 1e-12:
-        for c in range(3):
-            v[i, c] /= n
+@numba.njit(**_jit)
+def _copy_list(LA, C, src, dst):
+    for cat in range(N_CATS):
+        n = C[src * N_CATS + cat]
+        for j in range(n):
+            LA[_at(dst, cat, j)] = LA[_at(src, cat, j)]
+        C[dst * N_CATS + cat] = n
 
 
-@numba.njit(cache=True, nogil=True)
-def _nb_blend_exponent(k, pa, pb, out):
-    """cone_to_exponent(k·cone(pa) + (1 − k)·cone(pb)): cone angles, not exponents, blend."""
-    for i in range(out.shape[0]):
-        out[i] = _nb_exponent(k[i] * _nb_cone(pa[i]) + (1.0 - k[i]) * _nb_cone(pb[i]))
+@numba.njit(**_jit)
+def _blend(k, W, a, b, fp, fc, o):
+    """cone_to_exponent(k·cone(pa) + (1 − k)·cone(pb)) into field ``fp`` of ``o`` (its cone into
+    ``fc``): cone angles, not exponents, blend (closer to a perceptual blend; notes: "Blend
+    Visual Phenomena"). Cone angles already known are reused."""
+    pa = W[a + fp]
+    pb = W[b + fp]
+    if pa == pb:
+        c = W[a + fc]
+        W[o + fc] = c if c == c else W[b + fc]
+        W[o + fp] = pa
+        return
+    ca = W[a + fc]
+    if ca != ca:
+        ca = exponent_to_cone(pa)
+        W[a + fc] = ca  # a pure function of the record: kept for the next blend
+    cb = W[b + fc]
+    if cb != cb:
+        cb = exponent_to_cone(pb)
+        W[b + fc] = cb
+    c = k * ca + (1.0 - k) * cb
+    W[o + fc] = c
+    W[o + fp] = cone_to_exponent(c)
 
 
-def _pv(x, P, tail=()):
-    """``x`` as a float64 array over P points (a broadcast view where it is shared)."""
-    a = np.asarray(x, dtype=np.float64)
-    return np.broadcast_to(a, (P,) + tail) if a.shape != (P,) + tail else a
-
-
-def _combine(a: Lobe, b: Lobe, cat: str, wa, wb, P) -> Lobe:
-    """wa·a + wb·b: colors linear; cones, normals, tangents, η weighted by energy (one compiled
-    pass per point; the energy share is that of :func:`lobe_energy`)."""
-    wa = _pv(wa, P)
-    wb = _pv(wb, P)
-    cperp, cpar = np.empty((P, 3)), np.empty((P, 3))
-    normal, tangent = np.empty((P, 3)), np.empty((P, 3))
-    k = np.empty(P)
-    one = np.ones(P)
-    a_eta = _pv(a.eta, P) if a.eta is not None else one
-    b_eta = _pv(b.eta, P) if b.eta is not None else one
-    _nb_combine(_AVG_KIND[cat], _pv(a.cperp, P, (3,)), _pv(a.cpar, P, (3,)), _pv(a.normal, P, (3,)),
-                _pv(a.tangent, P, (3,)), a_eta, _pv(b.cperp, P, (3,)), _pv(b.cpar, P, (3,)), _pv(b.normal, P, (3,)),
-                _pv(b.tangent, P, (3,)), b_eta, wa, wb, cperp, cpar, normal, tangent, k)
-    out = Lobe(cperp=cperp, cpar=cpar, normal=normal, tangent=tangent)
-
-    def blend(pa, pb):
-        o = np.empty(P)
-        _nb_blend_exponent(k, _pv(pa, P), _pv(pb, P), o)
-        return o
-
-    if cat in ("S", "R", "TS", "TR"):
-        # cone angles (not exponents) blend: closer to a perceptual blend (notes: "Blend Visual Phenomena")
-        out.p_t = blend(a.p_t, b.p_t)
-        if cat in ("S", "R"):
-            out.p_b = blend(a.p_b, b.p_b)
-        else:
-            out.eta = k * a.eta + (1 - k) * b.eta
-            out.fresnel_p = blend(a.fresnel_p, b.fresnel_p)
-    return out
-
-
-def merge_lobes(a: Lobe, b: Lobe, cat: str, P: int) -> Lobe:
-    """Merge two lobes of one category: colors add (total energy kept exactly),
-    cones, normals, tangents and η blend weighted by energy."""
-    return _combine(a, b, cat, 1.0, 1.0, P)
-
-
-def _scaled(lobe: Lobe, w, P) -> Lobe:
-    w = np.broadcast_to(np.asarray(w, dtype=np.float64), (P,))
-    return Lobe(cperp=lobe.cperp * w[:, None], cpar=lobe.cpar * w[:, None], normal=lobe.normal,
-                tangent=lobe.tangent, p_t=lobe.p_t, p_b=lobe.p_b, eta=lobe.eta, fresnel_p=lobe.fresnel_p)
-
-
-def _expand(lobe: Lobe, P: int) -> Lobe:
-    def b(x, shape):
-        return None if x is None else np.ascontiguousarray(np.broadcast_to(x, shape), dtype=np.float64)
-    return Lobe(cperp=b(lobe.cperp, (P, 3)), cpar=b(lobe.cpar, (P, 3)), normal=b(lobe.normal, (P, 3)),
-                tangent=b(lobe.tangent, (P, 3)), p_t=b(lobe.p_t, (P,)), p_b=b(lobe.p_b, (P,)),
-                eta=b(lobe.eta, (P,)), fresnel_p=b(lobe.fresnel_p, (P,)))
-
-
-def _face_from_slots(slots: dict, P: int) -> dict:
-    face = {cat: [] for cat in CATEGORIES}
-    for slot, lobe in sorted(slots.items()):
-        face[_CATEGORY_OF_SLOT[slot]].append(_expand(lobe, P))
-    return face
-
-
-def _to_capacity(face: dict, P: int) -> dict:
-    """Sort each category sharpest first and merge the two closest cones until it fits."""
-    out = {}
-    for cat in CATEGORIES:
-        lobes = sorted(face[cat], key=lambda l: _sharpness_key(l, cat))
-        while len(lobes) > CAPACITY[cat]:
-            keys = [_sharpness_key(l, cat) for l in lobes]
-            i = int(np.argmin(np.diff(keys)))
-            lobes[i:i + 2] = [merge_lobes(lobes[i], lobes[i + 1], cat, P)]
-            lobes.sort(key=lambda l: _sharpness_key(l, cat))
-        out[cat] = lobes
-    return out
-
-
-def _over(top: dict, below: dict, alpha, P) -> dict:
-    """α·top + (1 − α)·below, slot by slot within a category."""
-    out = {}
-    for cat in CATEGORIES:
-        a_list, b_list = top[cat], below[cat]
-        merged = []
-        for i in range(max(len(a_list), len(b_list))):
-            a = a_list[i] if i < len(a_list) else None
-            b = b_list[i] if i < len(b_list) else None
-            if a is not None and b is not None:
-                merged.append(_combine(a, b, cat, alpha, 1.0 - alpha, P))
-            elif a is not None:
-                merged.append(_scaled(a, alpha, P))
-            else:
-                merged.append(_scaled(b, 1.0 - alpha, P))
-        out[cat] = merged
-    return out
-
-
-def _interact(lobes_cats, P, trapped=None):
-    """One path through the interaction table: [(lobe, cat), ...] in the order light meets them.
-
-    ``trapped`` is the coat's downward reflectance for diffuse light from
-    below; a diffuse result bounces between it and the diffuse beneath, summed
-    in closed form: × 1 / (1 − A·R).
-    """
-    cls = min(_CLASS[c] for _, c in lobes_cats)
-    transmitted_result = all(c in _TRANSMITTED for _, c in lobes_cats)
-    names = _TRANSMITTED if transmitted_result else _REFLECTED
-    cat = names[cls]
-    base, base_cat = lobes_cats[-1] if transmitted_result else next(
-        (l, c) for l, c in lobes_cats if c in _REFLECTED)
-    if cls == 0:
-        scale = np.ones((P, 3))
-        others = [(lobe, c) for lobe, c in lobes_cats if lobe is not base]
-        for lobe, c in others:
-            scale = scale * _average_color(lobe, c)
-        energy = scale * _average_color(base, base_cat)
-        if cat == "TD":
-            cperp = cpar = energy
-        elif others and all(c in ("TS", "TR") for _, c in others):
-            # through a smooth interface both ways: the coat's Fresnel shapes the
-            # diffuse (it fades at grazing, where the coat reflects everything)
-            if trapped is not None and base_cat == "D":
-                energy = energy / (1.0 - np.clip(_average_color(base, base_cat) * trapped, 0.0, 0.999))
-            cperp = energy / _DIFFUSE_AVG2
-            cpar = np.zeros((P, 3))
-        elif base_cat == "D":
-            cperp = base.cperp * scale
-            cpar = base.cpar * scale
-        else:
-            cperp = np.zeros((P, 3))
-            cpar = energy
-        return cat, Lobe(cperp=cperp, cpar=cpar, normal=base.normal, tangent=base.tangent)
-    cperp = np.ones((P, 3))
-    cpar = np.ones((P, 3))
-    s_t = np.zeros(P)
-    s_b = np.zeros(P)
-    # a lobe seen through a refracting interface above it is magnified: a cone
-    # of width c inside leaves about η·c wide, so its sin²(c/2) scales by η²
-    first = lobes_cats[0]
-    magnify = np.ones(P)
-    if not transmitted_result and first[1] in ("TS", "TR"):
-        magnify = np.maximum(first[0].eta, 1.0) ** 2
-    for lobe, c in lobes_cats:
-        cperp = cperp * lobe.cperp
-        cpar = cpar * lobe.cpar
-        a, b = _sin2(lobe, c)
-        if lobe is base and not transmitted_result:
-            a = a * magnify
-            b = b * magnify
-        s_t = s_t + a
-        s_b = s_b + b
-    # cones only widen: sin²(c/2) adds at each pass, capped at sin²(60°)
-    s_t = np.minimum(s_t, K.MAX_COAT_SIN2_HALF)
-    s_b = np.minimum(s_b, K.MAX_COAT_SIN2_HALF)
-    lobe = Lobe(cperp=cperp, cpar=cpar, normal=base.normal, tangent=base.tangent, p_t=_LN10 / s_t)
-    if cat in ("S", "R"):
-        lobe.p_b = _LN10 / s_b
+@numba.njit(**_jit)
+def _combine(cat, W, a, wa, b, wb, o):
+    """wa·a + wb·b into record ``o`` (``o`` may be ``a``): colors linear; cones, normals,
+    tangents and η weighted by the energy share k of a."""
+    ea = wa * _energy(cat, W, a)
+    eb = wb * _energy(cat, W, b)
+    tot = ea + eb
+    if tot > 0.0:
+        k = ea / tot
+    elif wa + wb > 0:
+        k = wa / max(wa + wb, 1e-300)
     else:
-        top = lobes_cats[0][0]
-        lobe.p_t = _LN10 / np.sqrt(s_t * s_b)
-        lobe.eta = base.eta
-        lobe.fresnel_p = top.fresnel_p
-    return cat, lobe
-
-
-def _alive(lobe: Lobe) -> bool:
-    return bool(np.any(lobe.cperp > 0.0) or np.any(lobe.cpar > 0.0))
-
-
-def _coat(top: dict, t_up: dict, bottom: dict, bottom_t: dict, P) -> dict:
-    """top.reflected + T↑ ⊗ bottom.reflected ⊗ T↓, and top.T ⊗ bottom.T (DESIGN §4)."""
-    out = {cat: list(top[cat]) for cat in _REFLECTED}
-    out.update({cat: [] for cat in _TRANSMITTED})
-    downs = [(l, c) for c in _TRANSMITTED for l in top[c] if _alive(l)]
-    ups = [(l, c) for c in _TRANSMITTED for l in t_up[c] if _alive(l)]
-    trapped = _trapped_reflectance(t_up, P)
-    for d in downs:
-        for c in _REFLECTED:
-            for b in bottom[c]:
-                if not _alive(b):
-                    continue
-                for u in ups:
-                    cat, lobe = _interact([d, (b, c), u], P, trapped)
-                    out[cat].append(lobe)
-        for c in _TRANSMITTED:
-            for b in bottom_t[c]:
-                if _alive(b):
-                    cat, lobe = _interact([d, (b, c)], P)
-                    out[cat].append(lobe)
-    return out
-
-
-def _collapse_faces(stack: Stack, normal, tangent, P):
-    front = back = None
-    for index, layer in enumerate(stack.layers):
-        n = normal if layer.normal is None else as_unit_vectors(layer.normal, f"layers[{index}].normal", None)
-        t = tangent if layer.tangent is None else as_unit_vectors(layer.tangent, f"layers[{index}].tangent", None)
-        dn = n if layer.diffuse_normal is None else as_unit_vectors(
-            layer.diffuse_normal, f"layers[{index}].diffuse_normal", None)
-        f_slots, b_slots = layer_lobes(layer.params, n, dn, t, P)
-        lf = _face_from_slots(f_slots, P)
-        lb = _face_from_slots(b_slots, P)
-        if front is None:
-            front, back = lf, lb
-            continue
-        alpha = np.broadcast_to(layer.presence, (P,))
-        if layer.mode == "over":
-            new_front, new_back = lf, lb
+        k = 0.5
+    if k == 1.0 or k == 0.0:
+        src = a if k == 1.0 else b
+        if src != o:
+            for f in range(R_PT, N_REC):
+                W[o + f] = W[src + f]
+    else:
+        same = True
+        for f in range(R_N, R_N + 6):
+            if W[a + f] != W[b + f]:
+                same = False
+        if same:
+            if o != a:
+                for f in range(R_N, R_N + 6):
+                    W[o + f] = W[a + f]
         else:
-            new_front = _to_capacity(_coat(lf, lb, front, front, P), P)
-            # seen from below: the stack beneath lies on top of this layer's back face
-            new_back = _to_capacity(_coat(back, front, lb, lb, P), P)
-        front = _to_capacity(_over(new_front, front, alpha, P), P)
-        back = _to_capacity(_over(new_back, back, alpha, P), P)
-    return front, back
+            nx = k * W[a + R_N] + (1.0 - k) * W[b + R_N]
+            ny = k * W[a + R_N + 1] + (1.0 - k) * W[b + R_N + 1]
+            nz = k * W[a + R_N + 2] + (1.0 - k) * W[b + R_N + 2]
+            length = math.sqrt(nx * nx + ny * ny + nz * nz)
+            if length > 1e-12:
+                nx, ny, nz = nx / length, ny / length, nz / length
+            tx = k * W[a + R_T] + (1.0 - k) * W[b + R_T]
+            ty = k * W[a + R_T + 1] + (1.0 - k) * W[b + R_T + 1]
+            tz = k * W[a + R_T + 2] + (1.0 - k) * W[b + R_T + 2]
+            d = tx * nx + ty * ny + tz * nz
+            tx, ty, tz = tx - d * nx, ty - d * ny, tz - d * nz
+            length = math.sqrt(tx * tx + ty * ty + tz * tz)
+            if length > 1e-12:
+                tx, ty, tz = tx / length, ty / length, tz / length
+            W[o + R_N], W[o + R_N + 1], W[o + R_N + 2] = nx, ny, nz
+            W[o + R_T], W[o + R_T + 1], W[o + R_T + 2] = tx, ty, tz
+        if cat == CAT_D or cat == CAT_TD:
+            W[o + R_PT] = 0.0
+            W[o + R_PB] = 0.0
+            W[o + R_ETA] = 1.0
+            W[o + R_FP] = 0.0
+        elif cat == CAT_S or cat == CAT_R:
+            iso = W[a + R_PT] == W[a + R_PB] and W[b + R_PT] == W[b + R_PB]
+            _blend(k, W, a, b, R_PT, R_CT, o)
+            if iso:
+                W[o + R_PB] = W[o + R_PT]  # isotropic lobes blend to an isotropic one
+                W[o + R_CB] = W[o + R_CT]
+            else:
+                _blend(k, W, a, b, R_PB, R_CB, o)
+            W[o + R_ETA] = 1.0
+            W[o + R_FP] = 0.0
+        else:
+            W[o + R_ETA] = k * W[a + R_ETA] + (1.0 - k) * W[b + R_ETA]
+            _blend(k, W, a, b, R_PT, R_CT, o)
+            _blend(k, W, a, b, R_FP, R_CF, o)
+            W[o + R_PB] = W[o + R_PT]
+            W[o + R_CB] = W[o + R_CT]
+        W[o + R_CONE] = np.nan
+    for q in range(6):
+        W[o + q] = wa * W[a + q] + wb * W[b + q]
+
+
+@numba.njit(**_inline)
+def _scaled(W, a, w, o):
+    for f in range(R_PT, N_REC):
+        W[o + f] = W[a + f]
+    for q in range(6):
+        W[o + q] = W[a + q] * w
+
+
+@numba.njit(**_inline)
+def _key(cat, W, a):
+    """Sort key, sharpest first: −p_t·p_b (the order of the cone angles)."""
+    return -(W[a + R_PT] * W[a + R_PB])
+
+
+@numba.njit(**_jit)
+def _cone(W, a):
+    """Cone angle (degrees) of the geometric mean exponent (kept in the record; for an
+    isotropic lobe it is also the cone of p_t and p_b)."""
+    c = W[a + R_CONE]
+    if c != c:
+        p_t = W[a + R_PT]
+        if p_t == W[a + R_PB]:
+            c = W[a + R_CT]
+            if c != c:
+                c = exponent_to_cone(p_t)  # √(p·p) is p
+                W[a + R_CT] = c
+                W[a + R_CB] = c
+        else:
+            c = exponent_to_cone(math.sqrt(p_t * W[a + R_PB]))
+        W[a + R_CONE] = c
+    return c
+
+
+@numba.njit(**_jit)
+def _reposition(W, LA, b, cat, n, j):
+    """Move lobe j of an otherwise sorted list of n to its place (a stable sort's result)."""
+    x = LA[_at(b, cat, j)]
+    key = _key(cat, W, x)
+    while j > 0 and _key(cat, W, LA[_at(b, cat, j - 1)]) > key:
+        LA[_at(b, cat, j)] = LA[_at(b, cat, j - 1)]
+        j -= 1
+    while j + 1 < n and _key(cat, W, LA[_at(b, cat, j + 1)]) < key:
+        LA[_at(b, cat, j)] = LA[_at(b, cat, j + 1)]
+        j += 1
+    LA[_at(b, cat, j)] = x
+
+
+@numba.njit(**_jit)
+def _to_capacity(W, LA, C, st, b):
+    """Sort each category sharpest first; while it holds more lobes than its capacity, merge
+    the two closest in cone angle (energy-weighted, total energy kept)."""
+    for cat in range(N_CATS):
+        n = C[b * N_CATS + cat]
+        if n <= 1:
+            continue
+        if _CAP[cat] == 1:
+            # diffuse: one sharpness, so merges go left to right; lobes of one frame just add
+            o = _alloc(st)
+            a0 = LA[_at(b, cat, 0)]
+            one_frame = True
+            for j in range(1, n):
+                a = LA[_at(b, cat, j)]
+                for f in range(R_N, R_N + 6):
+                    if W[a + f] != W[a0 + f]:
+                        one_frame = False
+            if one_frame:
+                for f in range(N_REC):
+                    W[o + f] = W[a0 + f]
+                for j in range(1, n):
+                    a = LA[_at(b, cat, j)]
+                    for q in range(6):
+                        W[o + q] = W[o + q] + W[a + q]
+                W[o + R_PT] = 0.0
+                W[o + R_PB] = 0.0
+                W[o + R_ETA] = 1.0
+                W[o + R_FP] = 0.0
+            else:
+                _combine(cat, W, a0, 1.0, LA[_at(b, cat, 1)], 1.0, o)
+                for j in range(2, n):
+                    _combine(cat, W, o, 1.0, LA[_at(b, cat, j)], 1.0, o)
+            LA[_at(b, cat, 0)] = o
+            C[b * N_CATS + cat] = 1
+            continue
+        if n == 2:
+            a0, a1 = LA[_at(b, cat, 0)], LA[_at(b, cat, 1)]
+            if _key(cat, W, a1) < _key(cat, W, a0):
+                LA[_at(b, cat, 0)], LA[_at(b, cat, 1)] = a1, a0
+            continue
+        for j in range(1, n):
+            _reposition(W, LA, b, cat, j + 1, j)
+        while n > 2:
+            best = 0
+            gap = _cone(W, LA[_at(b, cat, 1)]) - _cone(W, LA[_at(b, cat, 0)])
+            for j in range(1, n - 1):
+                g = _cone(W, LA[_at(b, cat, j + 1)]) - _cone(W, LA[_at(b, cat, j)])
+                if g < gap:
+                    gap = g
+                    best = j
+            o = _alloc(st)
+            _combine(cat, W, LA[_at(b, cat, best)], 1.0, LA[_at(b, cat, best + 1)], 1.0, o)
+            LA[_at(b, cat, best)] = o
+            for j in range(best + 1, n - 1):
+                LA[_at(b, cat, j)] = LA[_at(b, cat, j + 1)]
+            n -= 1
+            _reposition(W, LA, b, cat, n, best)
+        C[b * N_CATS + cat] = n
+
+
+@numba.njit(**_jit)
+def _over(W, LA, C, st, top, below, alpha, out):
+    """α·top + (1 − α)·below, slot by slot within a category (black results dropped)."""
+    for cat in range(N_CATS):
+        na = C[top * N_CATS + cat]
+        nb = C[below * N_CATS + cat]
+        m = 0
+        for j in range(max(na, nb)):
+            o = _alloc(st)
+            if j < na and j < nb:
+                _combine(cat, W, LA[_at(top, cat, j)], alpha, LA[_at(below, cat, j)], 1.0 - alpha, o)
+            elif j < na:
+                _scaled(W, LA[_at(top, cat, j)], alpha, o)
+            else:
+                _scaled(W, LA[_at(below, cat, j)], 1.0 - alpha, o)
+            if _alive(W, o):
+                LA[_at(out, cat, m)] = o
+                m += 1
+            else:
+                _free_last(st, o)
+        C[out * N_CATS + cat] = m
+
+
+@numba.njit(**_jit)
+def _operands(W, LA, C, lst, c0, c1, X, XI, base):
+    """Gather the lobes of categories c0..c1−1 of list ``lst`` as operands of the coat's paths
+    (at rows base…): record address and category, their average colors and sin²(c/2) along
+    tangent and bitangent. Returns how many."""
+    k = base
+    for cat in range(c0, c1):
+        for j in range(C[lst * N_CATS + cat]):
+            a = LA[_at(lst, cat, j)]
+            XI[k, 0] = a
+            XI[k, 1] = cat
+            for q in range(3):
+                X[k, q] = _avg(cat, W, a, q)
+            if cat != CAT_D and cat != CAT_TD:
+                X[k, 3] = min(_LN10 / W[a + R_PT], 1.0)
+                X[k, 4] = min(_LN10 / W[a + R_PB], 1.0)
+            k += 1
+    return k - base
+
+
+@numba.njit(**_jit)
+def _coat(W, LA, C, st, top, up, bottom, bottom_t, out, trapped, X, XI):
+    """top.reflected + T↑ ⊗ bottom.reflected ⊗ T↓, and top.T ⊗ bottom_t.T (DESIGN §4), into
+    list ``out`` (not yet brought to capacity). T↓ is ``top``'s transmitted lobes, T↑ ``up``'s.
+
+    Each path goes through the interaction table: down through the coat (d), off the layer
+    beneath (b) and back up (u) gives a reflected lobe; through the coat (d) and the
+    transmission beneath (b) a transmitted one. The result's type is the smallest sharpness
+    class of its lobes, its frame b's. Diffuse results: colors multiply by the others' average
+    colors; through smooth interfaces both ways the coat's Fresnel shapes the diffuse, and the
+    diffuse light from below that the coat's total internal reflection (``trapped``) sends back
+    bounces in closed form, × 1 / (1 − A·R). Highlight results: colors multiply per ⊥ and ∥,
+    sin²(c/2) adds per pass (the lobe below magnified by η² through a refracting coat), capped
+    at sin²(60°).
+    """
+    for cat in range(CAT_TD):
+        # copies: ``top`` may be the stack below (the back face), whose records live in the
+        # pool of an earlier layer
+        n = C[top * N_CATS + cat]
+        for j in range(n):
+            o = _alloc(st)
+            a = LA[_at(top, cat, j)]
+            for f in range(N_REC):
+                W[o + f] = W[a + f]
+            LA[_at(out, cat, j)] = o
+        C[out * N_CATS + cat] = n
+    for cat in range(CAT_TD, N_CATS):
+        C[out * N_CATS + cat] = 0
+    # share of diffuse light from below that the coat sends back down: its totally reflected
+    # part (outside the critical cone)
+    for q in range(3):
+        trapped[q] = 0.0
+    for cat in (CAT_TS, CAT_TR):
+        for j in range(C[up * N_CATS + cat]):
+            a = LA[_at(up, cat, j)]
+            e = min(W[a + R_ETA], 1.0)
+            for q in range(3):
+                cp = W[a + R_CPERP + q]
+                trapped[q] += (cp + (W[a + R_CPAR + q] - cp) / 21.0) * (1.0 - e * e)
+    nd = _operands(W, LA, C, top, CAT_TD, N_CATS, X, XI, 0)
+    if nd == 0:
+        return
+    nu = _operands(W, LA, C, up, CAT_TD, N_CATS, X, XI, 8)
+    nb = _operands(W, LA, C, bottom, 0, CAT_TD, X, XI, 16)
+    nt = _operands(W, LA, C, bottom_t, CAT_TD, N_CATS, X, XI, 24)
+    for kd in range(nd):
+        d, dc = XI[kd, 0], XI[kd, 1]
+        magnify = 1.0
+        if dc != CAT_TD:
+            e = max(W[d + R_ETA], 1.0)
+            magnify = e * e
+        for kb in range(16, 16 + nb):
+            b, bc = XI[kb, 0], XI[kb, 1]
+            for ku in range(8, 8 + nu):
+                u, uc = XI[ku, 0], XI[ku, 1]
+                cls = min(_CLASS[dc], _CLASS[bc], _CLASS[uc])
+                cat = CAT_D + cls
+                o = _alloc(st)
+                if cls == 0:
+                    through = dc >= CAT_TS and uc >= CAT_TS
+                    for q in range(3):
+                        scale = X[kd, q] * X[ku, q]
+                        energy = scale * X[kb, q]
+                        if through:
+                            if bc == CAT_D:
+                                energy = energy / (1.0 - min(max(X[kb, q] * trapped[q], 0.0), 0.999))
+                            cp, cq = energy / _DIFFUSE_AVG2, 0.0
+                        elif bc == CAT_D:
+                            cp, cq = W[b + R_CPERP + q] * scale, W[b + R_CPAR + q] * scale
+                        else:
+                            cp, cq = 0.0, energy
+                        W[o + R_CPERP + q] = cp
+                        W[o + R_CPAR + q] = cq
+                    W[o + R_PT] = 0.0
+                    W[o + R_PB] = 0.0
+                    W[o + R_ETA] = 1.0
+                    W[o + R_FP] = 0.0
+                else:
+                    for q in range(6):
+                        W[o + q] = W[d + q] * W[b + q] * W[u + q]
+                    s_t = min(X[kd, 3] + X[kb, 3] * magnify + X[ku, 3], _MAX_SIN2)
+                    s_b = min(X[kd, 4] + X[kb, 4] * magnify + X[ku, 4], _MAX_SIN2)
+                    W[o + R_PT] = _LN10 / s_t
+                    W[o + R_PB] = _LN10 / s_b
+                    W[o + R_ETA] = 1.0
+                    W[o + R_FP] = 0.0
+                _finish(W, LA, C, st, o, b, cat, out)
+        for kb in range(24, 24 + nt):
+            b, bc = XI[kb, 0], XI[kb, 1]
+            cls = min(_CLASS[dc], _CLASS[bc])
+            cat = CAT_TD + cls
+            o = _alloc(st)
+            if cls == 0:
+                for q in range(3):
+                    energy = X[kd, q] * X[kb, q]
+                    W[o + R_CPERP + q] = energy
+                    W[o + R_CPAR + q] = energy
+                W[o + R_PT] = 0.0
+                W[o + R_PB] = 0.0
+                W[o + R_ETA] = 1.0
+                W[o + R_FP] = 0.0
+            else:
+                for q in range(6):
+                    W[o + q] = W[d + q] * W[b + q]
+                s_t = min(X[kd, 3] + X[kb, 3], _MAX_SIN2)
+                s_b = min(X[kd, 4] + X[kb, 4], _MAX_SIN2)
+                p = _LN10 / math.sqrt(s_t * s_b)
+                W[o + R_PT] = p
+                W[o + R_PB] = p
+                W[o + R_ETA] = W[b + R_ETA]
+                W[o + R_FP] = W[d + R_FP]
+            _finish(W, LA, C, st, o, b, cat, out)
+
+
+@numba.njit(**_inline)
+def _finish(W, LA, C, st, o, b, cat, out):
+    """A path's result ``o``: b's frame, no cached cones; appended to ``out`` unless black."""
+    for f in range(R_SCRATCH, N_REC):
+        W[o + f] = np.nan
+    for f in range(R_N, R_N + 6):
+        W[o + f] = W[b + f]
+    if _alive(W, o):
+        n_out = C[out * N_CATS + cat]
+        LA[_at(out, cat, n_out)] = o
+        C[out * N_CATS + cat] = n_out + 1
+    else:
+        _free_last(st, o)
+
+
+@numba.njit(**_inline)
+def _unit3(buf, off, strd, e, i):
+    """Vector entry ``e`` at point ``i``, divided by its length (as ``as_unit_vectors``)."""
+    o = off[e] + strd[e] * i
+    x, y, z = buf[o], buf[o + 1], buf[o + 2]
+    n = math.sqrt(x * x + y * y + z * z)
+    return x / n, y / n, z / n
+
+
+@numba.njit(**_jit)
+def _check_vectors(buf, off, sizes, meta, entries):
+    """0, or (1: not finite, 2: zero length, entry) for the first bad vector of ``entries``
+    (an entry that shares an earlier one's array is that one)."""
+    for e in entries:
+        if meta[e, 1] == 2:
+            continue
+        zero = False
+        for k in range(sizes[e] // 3):
+            o = off[e] + 3 * k
+            x, y, z = buf[o], buf[o + 1], buf[o + 2]
+            if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+                return 1, e
+            zero |= math.sqrt(x * x + y * y + z * z) < 1e-12
+        if zero:
+            return 2, e
+    return 0, -1
+
+
+@numba.njit(**_jit)
+def _collapse_loop(buf_, off_, strd_, sizes_, modes, P, F_, alive, memo_, W_, LA_, C_, st_, vec_, cached_live_,
+                   X_, XI_):
+    """The loop over points of :func:`_collapse_points` (scratch arrays from the caller, used
+    through :func:`~usdsmits.model.lobes.unmanaged` views).
+
+    Records live in ``W``: first each layer's six front lobes (of this point, or of all points
+    when the layer's parameters do not vary) and, after all of them, the back-face copies of
+    its transmitted highlights (η inverted), then two pools that the layers of a point fill in
+    turn (a layer's results only refer to its own pool, the layer records and the pool of the
+    layer before). Lists hold record addresses.
+    """
+    buf, off, strd, sizes = unmanaged(buf_), unmanaged(off_), unmanaged(strd_), unmanaged(sizes_)
+    W, LA, C, st = unmanaged(W_), unmanaged(LA_), unmanaged(C_), unmanaged(st_)
+    vec, memo, F, cached_live = unmanaged(vec_), unmanaged(memo_), unmanaged(F_), unmanaged(cached_live_)
+    X, XI = unmanaged(X_), unmanaged(XI_)
+    trapped = vec[0:3]
+    n_layers = modes.size
+    E = LB.ENTRIES_PER_LAYER
+    e_n, e_t = n_layers * E, n_layers * E + 1
+    layer_size = N_CATS * N_REC
+    back_base = n_layers * layer_size
+    pool_base = 2 * n_layers * layer_size
+    pool_size = (W.size - pool_base - N_REC) // 2
+    layers3 = W[:back_base].reshape((n_layers, N_CATS, N_REC))
+    # per layer: what varies over the points (parameters, frames), and the lobes of layers
+    # whose parameters do not vary, computed once
+    vary_params = np.zeros(n_layers, dtype=np.bool_)
+    vary_frames = np.zeros(n_layers, dtype=np.bool_)
+    has_dn = np.zeros(n_layers, dtype=np.bool_)
+    framed = np.zeros(n_layers, dtype=np.bool_)
+    stack_varies = strd[e_n] != 0 or strd[e_t] != 0
+    for l in range(n_layers):
+        e0 = l * E
+        for e in range(LB.E_PRESENCE):
+            if strd[e0 + e] != 0:
+                vary_params[l] = True
+        has_dn[l] = sizes[e0 + LB.E_DIFFUSE_NORMAL] > 0
+        for e in (LB.E_NORMAL, LB.E_TANGENT, LB.E_DIFFUSE_NORMAL):
+            if strd[e0 + e] != 0:
+                vary_frames[l] = True
+        if stack_varies and (sizes[e0 + LB.E_NORMAL] == 0 or sizes[e0 + LB.E_TANGENT] == 0):
+            vary_frames[l] = True
+        if not vary_params[l]:
+            rec = layers3[l]
+            layer_colors(buf, off, strd, e0, 0, rec, cached_live[l])
+            for cat in range(N_CATS):
+                for f in range(R_SCRATCH, N_REC):
+                    rec[cat, f] = np.nan
+            for cat in (CAT_S, CAT_R, CAT_TS, CAT_TR):
+                rec[cat, R_CT] = exponent_to_cone(rec[cat, R_PT])
+                rec[cat, R_CB] = exponent_to_cone(rec[cat, R_PB])
+                if cat >= CAT_TS:
+                    rec[cat, R_CF] = exponent_to_cone(rec[cat, R_FP])
+
+    for i in range(P):
+        if i == 0 or stack_varies:
+            n0x, n0y, n0z = _unit3(buf, off, strd, e_n, i)
+            t0x, t0y, t0z = _unit3(buf, off, strd, e_t, i)
+        front, back, tmp = _FRONT, _BACK, _TMP
+        fk_n = fk_t = fk_d = -10  # the frame inputs last computed at this point (entry positions)
+        fk_a = 0.0
+        nx = ny = nz = dnx = dny = dnz = tx = ty = tz = dtx = dty = dtz = 0.0
+        pool = 0
+        for l in range(n_layers):
+            e0 = l * E
+            alpha = 1.0
+            if l > 0:
+                alpha = buf[off[e0 + LB.E_PRESENCE] + strd[e0 + LB.E_PRESENCE] * i]
+                if alpha == 0.0:
+                    continue  # α·L + (1 − α)·below is what is below, exactly
+            st[0] = pool_base + pool * pool_size
+            st[1] = st[0] + pool_size - N_REC
+            pool = 1 - pool
+            # this layer's lobes: computed per point, or once and given this point's frames
+            fa = l * layer_size
+            ba = back_base + l * layer_size
+            rec = layers3[l]
+            if vary_params[l]:
+                layer_colors(buf, off, strd, e0, i, rec, cached_live[l])
+                for cat in range(N_CATS):
+                    for f in range(R_SCRATCH, N_REC):
+                        rec[cat, f] = np.nan
+                need_frames = True
+            else:
+                need_frames = vary_frames[l] or not framed[l]
+            if need_frames:
+                # layers often share their frame inputs (the same arrays): reuse the last frame
+                e = e0 + LB.E_NORMAL
+                k_n = off[e] + strd[e] * i if sizes[e] > 0 else -1
+                e = e0 + LB.E_TANGENT
+                k_t = off[e] + strd[e] * i if sizes[e] > 0 else -2
+                e = e0 + LB.E_DIFFUSE_NORMAL
+                k_d = off[e] + strd[e] * i if sizes[e] > 0 else -3
+                angle = layer_angle(buf, off, strd, e0, i if vary_params[l] else 0)
+                if k_n != fk_n or k_t != fk_t or k_d != fk_d or angle != fk_a:
+                    fk_n, fk_t, fk_d, fk_a = k_n, k_t, k_d, angle
+                    if k_n >= 0:
+                        nx, ny, nz = _unit3(buf, off, strd, e0 + LB.E_NORMAL, i)
+                    else:
+                        nx, ny, nz = n0x, n0y, n0z
+                    if k_t >= 0:
+                        t_x, t_y, t_z = _unit3(buf, off, strd, e0 + LB.E_TANGENT, i)
+                    else:
+                        t_x, t_y, t_z = t0x, t0y, t0z
+                    tx, ty, tz = orthonormal_tangent(nx, ny, nz, t_x, t_y, t_z, angle)
+                    if k_d >= 0 and k_d == k_n and angle == 0.0:
+                        # the layer's diffuse normal is its normal (the same array)
+                        dnx, dny, dnz = nx, ny, nz
+                        dtx, dty, dtz = tx, ty, tz
+                    elif k_d >= 0:
+                        dnx, dny, dnz = _unit3(buf, off, strd, e0 + LB.E_DIFFUSE_NORMAL, i)
+                        dtx, dty, dtz = orthonormal_tangent(dnx, dny, dnz, t_x, t_y, t_z, 0.0)
+                    else:
+                        dnx, dny, dnz = nx, ny, nz
+                        dtx, dty, dtz = tx, ty, tz
+                set_frames(rec, nx, ny, nz, tx, ty, tz, dnx, dny, dnz, dtx, dty, dtz)
+                if not vary_params[l]:
+                    framed[l] = True
+                # the back face's transmitted highlights: η inverted
+                for cat in (CAT_TS, CAT_TR):
+                    if cached_live[l, cat]:
+                        a, b = fa + cat * N_REC, ba + cat * N_REC
+                        for f in range(N_REC):
+                            W[b + f] = W[a + f]
+                        W[b + R_ETA] = 1.0 / W[a + R_ETA]
+            lf, lb = (front, back) if l == 0 else (_LF, _LB)
+            for cat in range(N_CATS):
+                if cached_live[l, cat]:
+                    LA[_at(lf, cat, 0)] = fa + cat * N_REC
+                    LA[_at(lb, cat, 0)] = (ba if cat >= CAT_TS else fa) + cat * N_REC
+                    C[lf * N_CATS + cat] = 1
+                    C[lb * N_CATS + cat] = 1
+                else:
+                    C[lf * N_CATS + cat] = 0
+                    C[lb * N_CATS + cat] = 0
+            if l == 0:
+                continue
+            if modes[l] == 0:
+                new_front, new_back = _LF, _LB
+            else:
+                _coat(W, LA, C, st, _LF, _LB, front, front, _NF, trapped, X, XI)
+                _to_capacity(W, LA, C, st, _NF)
+                # seen from below: the stack beneath lies on top of this layer's back face
+                _coat(W, LA, C, st, back, front, _LB, _LB, _NB, trapped, X, XI)
+                _to_capacity(W, LA, C, st, _NB)
+                new_front, new_back = _NF, _NB
+            if alpha == 1.0:
+                # α·L + (1 − α)·below is L, exactly
+                _copy_list(LA, C, new_front, tmp)
+                front, tmp = tmp, front
+                _copy_list(LA, C, new_back, tmp)
+                back, tmp = tmp, back
+                continue
+            _over(W, LA, C, st, new_front, front, alpha, tmp)
+            _to_capacity(W, LA, C, st, tmp)
+            front, tmp = tmp, front
+            _over(W, LA, C, st, new_back, back, alpha, tmp)
+            _to_capacity(W, LA, C, st, tmp)
+            back, tmp = tmp, back
+        # this point's lobes into the full layout (each slot its own frame)
+        for face in range(2):
+            lst = front if face == 0 else back
+            for cat in range(N_CATS):
+                first = face * LY.SLOTS_PER_FACE + LB.CAT_FIRST_SLOT[cat]
+                for j in range(C[lst * N_CATS + cat]):
+                    s = first + j
+                    _put_lobe(W, LA[_at(lst, cat, j)], s, i, F, memo)
+                    alive[s, i] = True
+
+
+@numba.njit(**_inline)
+def _table_coord(p, memo, k):
+    """(ln p − ln p₀)/Δ of the isotropic table (remembers the last p of memo slot k)."""
+    if p != memo[k, 0]:
+        memo[k, 0] = p
+        memo[k, 1] = (math.log(p) - _LOG_P_MIN) / _LOG_P_STEP
+    return memo[k, 1]
+
+
+@numba.njit(**_jit)
+def _put_lobe(W, a, s, i, F, memo):
+    """Lobe record ``a`` as slot ``s`` at point ``i`` of the full layout (rows of
+    :mod:`usdsmits.model.layout`: colors, exponents, η, table coordinate), its frame in the
+    slot's frame rows; transmitted highlights also keep their Fresnel exponent (extra row)."""
+    r = _full_row(s)
+    for q in range(6):
+        F[r + q, i] = W[a + R_N + q]
+        F[r + 6 + q, i] = W[a + R_CPERP + q]
+    f = r + 6
+    kind = LY.SLOT_KIND[s % LY.SLOTS_PER_FACE]
+    if kind == LY.KIND_HIGHLIGHT:
+        p_t = W[a + R_PT]
+        p_b = W[a + R_PB]
+        F[f + LY.F_P_T, i] = p_t
+        F[f + LY.F_P_B, i] = p_b
+        iso = _table_coord(p_t, memo, 2 * s)
+        if p_t != p_b:
+            # anisotropic: row coordinate and signed anisotropy of the anisotropic table
+            # (usdsmits.model.aniso_norm.aniso_coords)
+            lt = math.log(p_t)
+            lb = math.log(p_b)
+            ell = 0.5 * (lt + lb)
+            z = ell + _A_ZETA_A * (1.0 - math.exp(-(ell - _A_LOG_P_MIN) / _A_ZETA_L))
+            beta = min(abs(lb - lt) / _TWO_LN10, 1.0)
+            F[f + LY.F_TABLE, i] = (z - _A_LOG_P_MIN) / _A_ZETA_STEP
+            F[f + LY.F_ETA, i] = beta if lt <= lb else -beta
+        else:
+            F[f + LY.F_TABLE, i] = iso
+            F[f + LY.F_ETA, i] = iso
+    elif kind == LY.KIND_TRANSMITTED_HIGHLIGHT:
+        F[f + LY.F_P_T, i] = W[a + R_PT]
+        F[f + LY.F_P_B, i] = W[a + R_PT]
+        F[f + LY.F_ETA, i] = W[a + R_ETA]
+        F[f + LY.F_TABLE, i] = _table_coord(W[a + R_FP], memo, 2 * s)
+        F[_extra_row(s), i] = W[a + R_FP]
+    else:
+        for q in range(6, LY.FIELDS_PER_SLOT):
+            F[f + q, i] = 0.0
+
+
+@numba.njit(**_jit)
+def _fill_empty(s, P, alive_, F_):
+    """:func:`_put_empty` at every point where slot ``s`` holds no lobe."""
+    alive, F = unmanaged(alive_), unmanaged(F_)
+    for i in range(P):
+        if not alive[s, i]:
+            _put_empty(s, i, F)
+
+
+@numba.njit(**_jit)
+def _put_empty(s, i, F):
+    """Slot ``s`` at point ``i`` where it holds no lobe: black, a valid frame (+z, +x) and
+    exponents inside the tables."""
+    r = _full_row(s)
+    for q in range(LY.FRAME_ROWS + LY.FIELDS_PER_SLOT):
+        F[r + q, i] = 0.0
+    F[r + 2, i] = 1.0
+    F[r + 3, i] = 1.0
+    f = r + 6
+    kind = LY.SLOT_KIND[s % LY.SLOTS_PER_FACE]
+    if kind == LY.KIND_HIGHLIGHT:
+        F[f + LY.F_P_T, i] = LB.P_EMPTY
+        F[f + LY.F_P_B, i] = LB.P_EMPTY
+        F[f + LY.F_TABLE, i] = _EMPTY_COORD
+        F[f + LY.F_ETA, i] = _EMPTY_COORD
+    elif kind == LY.KIND_TRANSMITTED_HIGHLIGHT:
+        F[f + LY.F_P_T, i] = LB.P_EMPTY
+        F[f + LY.F_P_B, i] = LB.P_EMPTY
+        F[f + LY.F_ETA, i] = 1.0
+        F[f + LY.F_TABLE, i] = _EMPTY_COORD
+        F[_extra_row(s), i] = LB.P_EMPTY
+
+
+@numba.njit(**_jit)
+def _collapse_points(buf, meta, comps, modes, P, like):
+    """The per-point collapse (see :func:`_collapse`). Returns (F, full, n_rows, slot_row,
+    slot_frame, face_normal, error, error_entry): the kernels' field array F (n_rows, P) in the
+    dtype of ``like``, the full layout it was compacted from (its last rows hold the Fresnel
+    exponents of transmitted highlights); error ≠ 0 means a bad vector or an exhausted record
+    pool (nothing else is valid then)."""
+    n_layers = modes.size
+    n_entries = meta.shape[0]
+    E = LB.ENTRIES_PER_LAYER
+    off = np.empty(n_entries, dtype=np.int64)
+    strd = np.empty(n_entries, dtype=np.int64)
+    entry_table(meta, comps, P, off, strd)
+    sizes = meta[:, 0].copy()
+    e_n, e_t, e_fn = n_layers * E, n_layers * E + 1, n_layers * E + 2
+    vec_entries = np.empty(3 + 3 * n_layers, dtype=np.int64)
+    vec_entries[0], vec_entries[1], vec_entries[2] = e_n, e_t, e_fn
+    for l in range(n_layers):
+        vec_entries[3 + 3 * l] = l * E + LB.E_NORMAL
+        vec_entries[4 + 3 * l] = l * E + LB.E_TANGENT
+        vec_entries[5 + 3 * l] = l * E + LB.E_DIFFUSE_NORMAL
+    slot_row = np.full(LY.N_SLOTS, -1, dtype=np.int32)
+    slot_frame = np.full(LY.N_SLOTS, -1, dtype=np.int32)
+    e_face = e_fn if sizes[e_fn] > 0 else e_n
+    n_face = sizes[e_face] // 3
+    face_normal = np.empty((n_face, 3))
+    err, err_entry = _check_vectors(buf, off, sizes, meta, vec_entries)
+    if err:
+        empty = np.empty((0, P), dtype=like.dtype)
+        return empty, empty, 0, slot_row, slot_frame, face_normal, err, err_entry
+    for k in range(n_face):
+        face_normal[k, 0], face_normal[k, 1], face_normal[k, 2] = _unit3(buf, off, strd, e_face, k)
+    # the full layout: face normal, then for every slot its frame rows and its fields; rows
+    # only of slots that hold a lobe somewhere are ever touched
+    F = np.empty((_FULL_ROWS, P + _PAD), dtype=like.dtype)
+    for c in range(3):
+        for i in range(P):
+            F[c, i] = face_normal[i if n_face > 1 else 0, c]
+    alive = np.zeros((LY.N_SLOTS, P + _PAD), dtype=np.bool_)
+    memo = np.full((2 * LY.N_SLOTS, 2), -1.0)
+    W = np.empty(2 * n_layers * N_CATS * N_REC + 2 * _POOL * N_REC + N_REC)
+    st = np.zeros(3, dtype=np.int64)
+    _collapse_loop(buf, off, strd, sizes, modes, P, F, alive, memo, W,
+                   np.zeros(_N_LISTS * N_CATS * _MAXN, dtype=np.int64), np.zeros(_N_LISTS * N_CATS, dtype=np.int64),
+                   st, np.zeros(3), np.zeros((n_layers, N_CATS), dtype=np.bool_), np.zeros((32, 5)),
+                   np.zeros((32, 2), dtype=np.int64))
+    if st[2]:
+        return F[:0, :P], F, 0, slot_row, slot_frame, face_normal, 3, -1
+    # the layout: occupied slots (a lobe at some point) in slot order, each preceded by its
+    # frame the first time the frame is used; a slot shares the frame of an earlier one where
+    # their normals and tangents are equal at every point both have a lobe
+    occupied = np.zeros(LY.N_SLOTS, dtype=np.bool_)
+    for s in range(LY.N_SLOTS):
+        for i in range(P):
+            if alive[s, i]:
+                occupied[s] = True
+                break
+        if occupied[s]:
+            _fill_empty(s, P, alive, F)
+    founder = np.full(LY.N_SLOTS, -1, dtype=np.int64)  # slot whose frame rows each slot uses
+    defined = np.zeros((LY.N_SLOTS, P), dtype=np.bool_)
+    for s in range(LY.N_SLOTS):
+        if not occupied[s]:
+            continue
+        rs = _full_row(s)
+        for g in range(s):
+            if founder[g] != g:
+                continue
+            rg = _full_row(g)
+            ok = True
+            for q in range(LY.FRAME_ROWS):
+                bad = False
+                for i in range(P):  # branch-free: vectorizes
+                    bad |= (F[rs + q, i] != F[rg + q, i]) & alive[s, i] & defined[g, i]
+                if bad:
+                    ok = False
+                    break
+            if ok:
+                founder[s] = g
+                for i in range(P):
+                    if alive[s, i] and not defined[g, i]:
+                        defined[g, i] = True
+                        for q in range(6):
+                            F[rg + q, i] = F[rs + q, i]
+                break
+        if founder[s] < 0:
+            founder[s] = s
+            for i in range(P):
+                defined[s, i] = alive[s, i]
+    # the compact layout, copied out of the full one
+    n_rows = LY.FACE_ROWS
+    for s in range(LY.N_SLOTS):
+        if occupied[s]:
+            if founder[s] == s:
+                slot_frame[s] = n_rows
+                n_rows += LY.FRAME_ROWS
+            else:
+                slot_frame[s] = slot_frame[founder[s]]
+            slot_row[s] = n_rows
+            n_rows += LY.FIELDS_PER_SLOT
+    out = np.empty((n_rows, P), dtype=like.dtype)
+    for r in range(LY.FACE_ROWS):
+        _copy_row(F, r, out, r, P)
+    for s in range(LY.N_SLOTS):
+        if occupied[s]:
+            r = _full_row(s)
+            if founder[s] == s:
+                for q in range(LY.FRAME_ROWS):
+                    _copy_row(F, r + q, out, slot_frame[s] + q, P)
+            for q in range(LY.FIELDS_PER_SLOT):
+                _copy_row(F, r + LY.FRAME_ROWS + q, out, slot_row[s] + q, P)
+    return out, F, n_rows, slot_row, slot_frame, face_normal, 0, -1
+
+
+@numba.njit(**_jit)
+def _copy_row(src_, r, dst_, q, P):
+    src, dst = unmanaged(src_), unmanaged(dst_)
+    for i in range(P):
+        dst[q, i] = src[r, i]
+
+
+def _vector_entry(value, name, layer=None):
+    """``value`` as a float64 array of (3,) or (N, 3) vectors; SmitsError naming ``name`` (of
+    ``layers[layer]``) otherwise."""
+    v = np.asarray(value, dtype=np.float64)
+    if not (v.ndim == 1 and v.shape[0] == 3 or v.ndim == 2 and v.shape[1] == 3):
+        where = name if layer is None else f"layers[{layer}].{name}"
+        raise SmitsError(f"{where}: expected (3,) or (N, 3) vectors, got shape {np.shape(value)}")
+    return v
+
+
+_DEFAULT_NORMAL = np.array([0.0, 0.0, 1.0])
+_DEFAULT_TANGENT = np.array([1.0, 0.0, 0.0])
+_VECTOR_NAMES = {LB.E_NORMAL: "normal", LB.E_TANGENT: "tangent", LB.E_DIFFUSE_NORMAL: "diffuse_normal"}
+
+
+@lru_cache(maxsize=64)
+def _entry_comps(n_layers):
+    """Components per point of the entries of a stack of ``n_layers``, and its vector entries
+    (the stack's first, so a layer's vectors that are the stack's are stored once)."""
+    E = LB.ENTRIES_PER_LAYER
+    vectors = [n_layers * E, n_layers * E + 1, n_layers * E + 2] + [
+        l * E + e for l in range(n_layers) for e in (LB.E_NORMAL, LB.E_TANGENT, LB.E_DIFFUSE_NORMAL)]
+    return np.array(LB.ENTRY_COMPS * n_layers + (3, 3, 3), dtype=np.int64), frozenset(vectors)
 
 
 def _collapse(self: Stack, normal=None, tangent=None, face_normal=None, dtype=np.float32) -> LobeSet:
-    """Collapse the stack to one lobe set of fixed capacity (DESIGN §4).
+    """Collapse the stack to one lobe set of fixed capacity (DESIGN §4), point by point.
 
     Parameters
     ----------
@@ -486,32 +1091,175 @@ def _collapse(self: Stack, normal=None, tangent=None, face_normal=None, dtype=np
         came from.
     face_normal : optional
         Decides the face (default ``normal``).
+    dtype : float32 (default) or float64
+        Of the kernels' field array; the :class:`Lobe` objects of ``.lobes`` are float64.
 
     Returns
     -------
     LobeSet
         At most 1 diffuse, 2 specular and 2 reflection lobes per side and
         face (:data:`CAPACITY`), carrying the stack's emission and opacity.
+        Each point's lobes depend only on that point's inputs; a slot that
+        holds a lobe at some points is black at the others.
     """
-    n = as_unit_vectors(normal, "normal", (0.0, 0.0, 1.0))
-    t = as_unit_vectors(tangent, "tangent", (1.0, 0.0, 0.0))
-    fn = n if face_normal is None else as_unit_vectors(face_normal, "face_normal", None)
-    sizes = [n.shape[0], t.shape[0], fn.shape[0], self.emissive_color.reshape(-1, 3).shape[0],
-             self.opacity.reshape(-1).shape[0]]
-    for layer in self.layers:
-        sizes += [layer.params.n_points, layer.presence.reshape(-1).shape[0]]
-        for v in (layer.normal, layer.tangent, layer.diffuse_normal):
+    dtype = np.dtype(dtype)
+    if dtype not in (np.float32, np.float64):
+        raise SmitsError(f"dtype: float32 or float64, not {dtype}")
+    n = _DEFAULT_NORMAL if normal is None else _vector_entry(normal, "normal")
+    t = _DEFAULT_TANGENT if tangent is None else _vector_entry(tangent, "tangent")
+    fn = None if face_normal is None else _vector_entry(face_normal, "face_normal")
+    sizes = [n.size // 3, t.size // 3, n.size // 3 if fn is None else fn.size // 3,
+             self.emissive_color.size // 3, self.opacity.size]
+    arrays = []
+    modes = []
+    for index, layer in enumerate(self.layers):
+        d = layer.params.__dict__
+        arrays += [d[name] for name in LB.PARAM_NAMES]
+        arrays.append(layer.presence)
+        sizes += [d["n_points"], layer.presence.size]
+        for v, what in ((layer.normal, "normal"), (layer.tangent, "tangent"), (layer.diffuse_normal, "diffuse_normal")):
             if v is not None:
-                sizes.append(np.atleast_2d(np.asarray(v)).shape[0])
+                v = _vector_entry(v, what, index)
+                sizes.append(v.size // 3)
+            arrays.append(v)
+        modes.append(layer.mode == "coat")
     P = _n_points(*sizes)
-    front, back = _collapse_faces(self, n, t, P)
-    lobes = {}
-    for offset, face in ((0, front), (LY.SLOTS_PER_FACE, back)):
-        for cat in CATEGORIES:
-            for slot, lobe in zip(_SLOTS[cat], face[cat]):
-                if _alive(lobe):
-                    lobes[offset + slot] = lobe
-    return LobeSet(lobes, fn, dtype=dtype, emission=self.emissive_color, opacity=self.opacity)
+    arrays += [n, t, fn]
+    comps, shared = _entry_comps(len(self.layers))
+    buf, meta = pack_entries(arrays, shared)
+    source = (buf, meta, comps, np.array(modes, dtype=np.int64), P)
+    return _lobe_set(source, dtype, self.emissive_color, self.opacity, len(self.layers))
+
+
+_LIKE = {np.dtype(np.float32): np.empty(0, np.float32), np.dtype(np.float64): np.empty(0, np.float64)}
+
+
+def _lobe_set(source, dtype, emission, opacity, n_layers):
+    """Run the compiled collapse on packed inputs; the LobeSet of its field array."""
+    F, full, n_rows, slot_row, slot_frame, face, err, entry = _collapse_points(*source, _LIKE[dtype])
+    if err == 3:
+        raise RuntimeError("layer collapse: record pool exhausted (a bug)")
+    if err:
+        k = n_layers * LB.ENTRIES_PER_LAYER
+        if entry >= k:
+            name = ("normal", "tangent", "face_normal")[entry - k]
+        else:
+            name = f"layers[{entry // LB.ENTRIES_PER_LAYER}].{_VECTOR_NAMES[entry % LB.ENTRIES_PER_LAYER]}"
+        raise SmitsError(f"{name}: NaN or infinite components" if err == 1 else f"{name}: zero-length vector")
+    fresnel = full[_FULL_ROWS - LY.N_SLOTS:, :F.shape[1]].copy() if dtype == np.float64 else None
+    del full
+
+    def lobes():
+        # float64 Lobe objects: of this field array, or of the same collapse in float64
+        if dtype == np.float64:
+            return _lobes_of_fields(F, fresnel, slot_row, slot_frame)
+        F64, full64, _, rows, frames, _, _, _ = _collapse_points(*source, _LIKE[np.dtype(np.float64)])
+        return _lobes_of_fields(F64, full64[_FULL_ROWS - LY.N_SLOTS:, :F64.shape[1]], rows, frames)
+
+    def astype(new_dtype):
+        return _lobe_set(source, np.dtype(new_dtype), emission, opacity, n_layers)
+
+    return LobeSet.from_fields(F, slot_row, slot_frame, face, dtype=dtype, emission=emission, opacity=opacity,
+                               lobes=lobes, astype=astype)
+
+
+def _lobes_of_fields(F, fresnel, slot_row, slot_frame):
+    """The :class:`Lobe` objects (float64 copies) of a collapse's field array (``fresnel``: the
+    Fresnel exponents of transmitted highlights, a row per slot)."""
+    out = {}
+    for s in range(LY.N_SLOTS):
+        row = int(slot_row[s])
+        if row < 0:
+            continue
+        fr = int(slot_frame[s])
+        lobe = Lobe(cperp=np.ascontiguousarray(F[row:row + 3].T), cpar=np.ascontiguousarray(F[row + 3:row + 6].T),
+                    normal=np.ascontiguousarray(F[fr:fr + 3].T), tangent=np.ascontiguousarray(F[fr + 3:fr + 6].T))
+        kind = LY.SLOT_KIND[s % LY.SLOTS_PER_FACE]
+        if kind == LY.KIND_HIGHLIGHT:
+            lobe.p_t, lobe.p_b = F[row + LY.F_P_T].copy(), F[row + LY.F_P_B].copy()
+        elif kind == LY.KIND_TRANSMITTED_HIGHLIGHT:
+            lobe.p_t, lobe.eta = F[row + LY.F_P_T].copy(), F[row + LY.F_ETA].copy()
+            lobe.fresnel_p = np.array(fresnel[s], dtype=np.float64)
+        out[s] = lobe
+    return out
 
 
 Stack.collapse = _collapse
+
+
+# --- lobe-object helpers (converters, tests) -----------------------------------------
+
+def _records_of(lobes, cat, P):
+    """(len(lobes), P, N_REC) records of Lobe objects over P points."""
+    out = np.zeros((len(lobes), P, N_REC))
+    out[:, :, R_SCRATCH:] = np.nan
+    for j, lobe in enumerate(lobes):
+        out[j, :, R_CPERP:R_CPERP + 3] = np.broadcast_to(lobe.cperp, (P, 3))
+        out[j, :, R_CPAR:R_CPAR + 3] = np.broadcast_to(lobe.cpar, (P, 3))
+        out[j, :, R_N:R_N + 3] = np.broadcast_to(lobe.normal, (P, 3))
+        out[j, :, R_T:R_T + 3] = np.broadcast_to(lobe.tangent, (P, 3))
+        out[j, :, R_ETA] = 1.0
+        if cat in ("S", "R", "TS", "TR"):
+            out[j, :, R_PT] = np.broadcast_to(lobe.p_t, (P,))
+            out[j, :, R_PB] = np.broadcast_to(lobe.p_b if cat in ("S", "R") else lobe.p_t, (P,))
+        if cat in ("TS", "TR"):
+            out[j, :, R_ETA] = np.broadcast_to(lobe.eta, (P,))
+            out[j, :, R_FP] = np.broadcast_to(lobe.fresnel_p, (P,))
+    return out
+
+
+@numba.njit(**_jit)
+def _merge_points(cat, recs, out):
+    W = np.empty(3 * N_REC)
+    for i in range(recs.shape[1]):
+        for f in range(N_REC):
+            W[f] = recs[0, i, f]
+            W[N_REC + f] = recs[1, i, f]
+        _combine(cat, W, 0, 1.0, N_REC, 1.0, 2 * N_REC)
+        for f in range(N_REC):
+            out[i, f] = W[2 * N_REC + f]
+
+
+@numba.njit(**_jit)
+def _energy_points(cat, recs, out):
+    W = np.empty(N_REC)
+    for i in range(recs.shape[1]):
+        for f in range(N_REC):
+            W[f] = recs[0, i, f]
+        out[i] = _energy(cat, W, 0)
+
+
+def _lobe_of_record(r, cat):
+    lobe = Lobe(cperp=r[:, R_CPERP:R_CPERP + 3].copy(), cpar=r[:, R_CPAR:R_CPAR + 3].copy(),
+                normal=r[:, R_N:R_N + 3].copy(), tangent=r[:, R_T:R_T + 3].copy())
+    if cat in ("S", "R"):
+        lobe.p_t, lobe.p_b = r[:, R_PT].copy(), r[:, R_PB].copy()
+    elif cat in ("TS", "TR"):
+        lobe.p_t, lobe.eta, lobe.fresnel_p = r[:, R_PT].copy(), r[:, R_ETA].copy(), r[:, R_FP].copy()
+    return lobe
+
+
+def merge_lobes(a: Lobe, b: Lobe, cat: str, P: int) -> Lobe:
+    """Merge two lobes of one category: colors add (total energy kept exactly),
+    cones, normals, tangents and η blend weighted by energy (the collapse's merge, per point)."""
+    out = np.empty((P, N_REC))
+    _merge_points(_CAT_ID[cat], _records_of([a, b], cat, P), out)
+    return _lobe_of_record(out, cat)
+
+
+def lobe_energy(lobe: Lobe, cat: str) -> np.ndarray:
+    """View-independent energy (luminance of the average color), (P,)."""
+    P = _n_points(*(np.shape(x)[0] if np.ndim(x) > 1 or x is lobe.eta else 1
+                    for x in (lobe.cperp, lobe.cpar, lobe.eta) if x is not None))
+    out = np.empty(P)
+    _energy_points(_CAT_ID[cat], _records_of([lobe], cat, P), out)
+    return out
+
+
+def _expand(lobe: Lobe, P: int) -> Lobe:
+    """A lobe with every array over P points (contiguous float64 copies)."""
+    def b(x, shape):
+        return None if x is None else np.ascontiguousarray(np.broadcast_to(x, shape), dtype=np.float64)
+    return Lobe(cperp=b(lobe.cperp, (P, 3)), cpar=b(lobe.cpar, (P, 3)), normal=b(lobe.normal, (P, 3)),
+                tangent=b(lobe.tangent, (P, 3)), p_t=b(lobe.p_t, (P,)), p_b=b(lobe.p_b, (P,)),
+                eta=b(lobe.eta, (P,)), fresnel_p=b(lobe.fresnel_p, (P,)))
