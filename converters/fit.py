@@ -118,6 +118,8 @@ from usdsmits.model import constants as K
 from usdsmits.model import layout as LY
 from usdsmits.model.layering import Layer, Stack, lobe_energy
 from usdsmits.model.lobes import Lobe, LobeSet
+# views without a reference count for the fits' per-point functions (see lobes.unmanaged)
+from usdsmits.model.lobes import unmanaged as _unmanaged
 from usdsmits.model.params import SmitsParams
 from usdsmits.model.bsdf import eval_bsdf
 
@@ -407,23 +409,6 @@ _NJ = dict(cache=True, nogil=True)
 #: edit of those needs this file touched, or its __pycache__ cleared.)
 _NJF = dict(cache=True, nogil=True, error_model="numpy")
 
-
-from numba.core.extending import intrinsic as _intrinsic  # noqa: E402
-from numba.np.arrayobj import make_array as _make_array, populate_array as _populate_array  # noqa: E402
-
-
-@_intrinsic
-def _unmanaged(typingctx, arr):
-    """A view of ``arr`` without a reference count: the fits' per-point functions take their
-    tables and rows as such views, so that passing them costs no atomic reference counting. The
-    caller keeps ``arr`` alive (an argument of the enclosing kernel)."""
-    def codegen(context, builder, sig, args):
-        src = _make_array(arr)(context, builder, value=args[0])
-        dst = _make_array(arr)(context, builder)
-        _populate_array(dst, data=src.data, shape=src.shape, strides=src.strides, itemsize=src.itemsize,
-                        meminfo=None)
-        return dst._getvalue()
-    return arr(arr), codegen
 
 
 @_nb.njit(**_NJ)
