@@ -24,7 +24,9 @@ A bake of the prim ``--prim`` (default: the stage's defaultPrim) of ``INPUT`` in
    ``0..N-1`` in one process (``N = ceil(T / tile_texels)``, or the ``N`` of tile files already in
    the work folder) and skips those already present: a killed bake started again resumes.
    Tile files hold float32 values, the precision of every output (USD ``float`` attributes,
-   half-float EXR, 8-bit PNG).  Material-only bakes run ``threads`` tiles at once.
+   half-float EXR, 8-bit PNG); a value that is the same (bit for bit) over a tile's texels of a
+   mesh is stored once.  A full bake also keeps every tile it computes in memory and assembles
+   from there (the values its tile files hold), reading only the tiles an earlier run left.  Material-only bakes run ``threads`` tiles at once.
 4. **Assembly** (:func:`merge`, automatic at the end of a full bake): the tile files (one complete
    set ``0..N-1``) are concatenated, every product is written per mesh and UDIM tile as an image
    (dilated with :func:`usdsmits.bake.dilate`, :func:`usdsmits.bake.default_padding` rings),
@@ -75,6 +77,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 from usdsmits.bake.products import AO_DISTANCE, SUPERSAMPLE, check_products
@@ -443,7 +446,53 @@ def _tile_range(total, k, n):
     return (k * total) // n, ((k + 1) * total) // n
 
 
-def _compute_tile(job: _Job, k, n, tracer_box, progress):
+#: Suffix of a tile file entry holding the first row of an array whose rows are all the same
+#: (bit for bit) over the tile's texels of that mesh; the loader repeats it.
+ROW0 = "@row0"
+
+
+def _rows_bitwise_equal(v):
+    v = np.ascontiguousarray(v)
+    if v.shape[0] <= 1 or v.dtype.itemsize not in (4, 8):
+        return False
+    return bool(_rows_identical(v.reshape(v.shape[0], -1).view(np.uint32 if v.dtype.itemsize == 4 else np.uint64)))
+
+
+class _Results:
+    """The bake's per-texel values in memory, one float32 array per mesh and key over all of the
+    mesh's texels, filled tile by tile (by the tile workers, each into its own rows) or from tile
+    files already on disk; the assembly reads them without a round trip through the tile files.
+    ``filled[j][key]`` counts the rows written, so a tile that lacks a key is caught as before."""
+
+    def __init__(self, job: _Job):
+        import threading
+
+        self.job = job
+        self.arrays = [dict() for _ in job.mesh_ids]
+        self.filled = [dict() for _ in job.mesh_ids]
+        self.strings = {}               # tile k -> its strings ({"j/key": value})
+        self._lock = threading.Lock()
+
+    def rows(self, j, key, lo, hi, tail, dtype=np.float32):
+        """Rows ``lo:hi`` (mesh-local texels) of mesh ``j``'s ``key`` array (allocated on first use)."""
+        arr = self.arrays[j].get(key)
+        if arr is None:
+            with self._lock:
+                arr = self.arrays[j].get(key)
+                if arr is None:
+                    arr = np.zeros((int(self.job.counts[j]),) + tuple(tail), dtype)
+                    self.arrays[j][key] = arr
+                    self.filled[j][key] = 0
+        if arr.shape[1:] != tuple(tail):
+            raise SmitsError(f"{self.job.workdir}: mesh {self.job.mesh_names[j]}: {key} has shape {tail} in one "
+                             f"tile and {arr.shape[1:]} in another")
+        with self._lock:
+            self.filled[j][key] += hi - lo
+        return arr[lo:hi]
+
+
+def _compute_tile(job: _Job, k, n, tracer_box, progress, results: _Results | None = None):
+    """Bake tile ``k`` of ``n`` into its tile file (and, with ``results``, into those arrays)."""
     from usdsmits.bake.products import (EVAL_BLOCK, Tracer, ao_product, fitted_albedo, lighting_product,
                                         material_products, material_sources)
 
@@ -455,17 +504,28 @@ def _compute_tile(job: _Job, k, n, tracer_box, progress):
     need_trace = "lighting" in s.products or "ao" in s.products
     if need_trace and "tracer" not in tracer_box:
         tracer_box["tracer"] = Tracer(job.scene, job.stage, job.lights(), s.spp, s.max_depth, job.threads, s.seed)
-    out = {}
+    data = {}
     strings = {}
     for j in range(len(job.mesh_ids)):
-        lo, hi = max(a, int(job.offsets[j])), min(b, int(job.offsets[j + 1]))
+        off = int(job.offsets[j])
+        lo, hi = max(a, off), min(b, int(job.offsets[j + 1]))
         if lo >= hi:
             continue
         tex = job.texels(j)
         r = job.rasters[j]
+        dest = {}        # key -> float32 rows of this tile (views into ``results`` when given)
+
+        def rows(key, tail):
+            if key not in dest:
+                if results is not None:
+                    dest[key] = results.rows(j, key, lo - off, hi - off, tail)
+                else:
+                    dest[key] = np.zeros((hi - lo,) + tuple(tail), np.float32)
+            return dest[key]
+
         for c0 in range(lo, hi, EVAL_BLOCK):
             c1 = min(hi, c0 + EVAL_BLOCK)
-            sl = slice(c0 - int(job.offsets[j]), c1 - int(job.offsets[j]))
+            sl = slice(c0 - off, c1 - off)
             tri = tex["triangle"][sl]
             arrays, strs = material_products(sources, job.scene.material[tri], tex["st"][sl], tex["position"][sl],
                                              r.width, r.height, s.supersample)
@@ -477,14 +537,21 @@ def _compute_tile(job: _Job, k, n, tracer_box, progress):
                 arrays["ao"] = ao_product(tracer_box["tracer"], c0, tex["position"][sl], tex["normal"][sl],
                                           tex["tangent"][sl], tri)
             for key, v in arrays.items():
-                out.setdefault(f"{j}/{key}", []).append(np.asarray(v, np.float32))
+                v = np.asarray(v)
+                rows(key, v.shape[1:])[c0 - lo:c1 - lo] = v          # one cast to float32, no concatenation
             for key, v in strs.items():
                 sk = f"{j}/{key}"
                 if not (key == "preview.opacity_mode" and strings.get(sk) == "presence"):
                     strings[sk] = v
             if progress is not None:
                 progress(c1 - c0)
-    data = {key: np.concatenate(v) for key, v in out.items()}
+        for key, v in dest.items():
+            if _rows_bitwise_equal(v):          # the same in every texel of the tile: its first row
+                data[f"{j}/{key}{ROW0}"] = v[:1]
+            else:
+                data[f"{j}/{key}"] = v
+    if results is not None:
+        results.strings[k] = strings
     data["__strings__"] = np.array(json.dumps(strings, sort_keys=True))
     data["__range__"] = np.array([a, b], np.int64)
     os.makedirs(job.workdir, exist_ok=True)
@@ -599,13 +666,14 @@ def bake(source, outdir, *, prim=None, settings: BakeSettings | None = None, til
     todo = [k for k in range(n) if k not in have]
     left = sum(_tile_range(job.total, k, n)[1] - _tile_range(job.total, k, n)[0] for k in todo)
     bar = _bar(left, progress, "bake")
+    results = _Results(job)
     try:
         traced = "lighting" in settings.products or "ao" in settings.products
         workers = min(max(1, int(threads)), len(todo))
         if traced or workers <= 1:
             # the tracer runs its own threads
             for k in todo:
-                _compute_tile(job, k, n, box, bar.update if bar else None)
+                _compute_tile(job, k, n, box, bar.update if bar else None, results)
         else:
             # material only: tiles are pointwise and land in their own files, so ``threads``
             # tiles run at once (numpy and the numba kernels release the GIL)
@@ -615,12 +683,14 @@ def bake(source, outdir, *, prim=None, settings: BakeSettings | None = None, til
 
             box["sources"] = material_sources(job.scene, job.stage)
             with ThreadPoolExecutor(workers) as pool:
-                for f in [pool.submit(_compute_tile, job, k, n, box, bar.update if bar else None) for k in todo]:
+                for f in [pool.submit(_compute_tile, job, k, n, box, bar.update if bar else None, results)
+                          for k in todo]:
                     f.result()
     finally:
         if bar is not None:
             bar.close()
-    rep = _assemble(job, n)
+    rep = _assemble(job, n, results)
+    del results
     rep.status = "baked"
     rep.seconds = round(time.time() - t0, 3)
     return rep
@@ -675,6 +745,7 @@ class _TextureWriter:
         self.max_pending = 2 * max(1, int(workers)) + 2      # images in flight (bounded memory)
         self.pending: dict[str, object] = {}
         self.written: list[str] = []
+        self._masks: dict[int, np.ndarray] = {}
 
     def finish(self):
         """Wait for the background writes; raise the first error (after all of them ended)."""
@@ -688,7 +759,7 @@ class _TextureWriter:
 
     def write(self, name, key, values, res=None):
         os.makedirs(self.folder, exist_ok=True)
-        v = np.asarray(values, np.float64)
+        v = np.asarray(values)          # any float dtype: the images are float32 (one cast, in image())
         tiles = [self.raster.tiles[t] for t in sorted(self.raster.tiles)]
         if v.shape[0] != sum(t.count for t in tiles):
             raise SmitsError(f"{name} {key}: {v.shape[0]} values for {sum(t.count for t in tiles)} texels")
@@ -720,7 +791,10 @@ class _TextureWriter:
         from usdsmits.bake.raster import default_padding, dilate
 
         img = t.image(part, dtype=np.float32)
-        img = dilate(img, t.mask, default_padding((t.width, t.height)))
+        mask = self._masks.get(t.tile)
+        if mask is None:                      # one coverage mask per UDIM tile, shared by its images
+            mask = self._masks.setdefault(t.tile, t.mask)
+        img = dilate(img, mask, default_padding((t.width, t.height)))
         if png:
             data = np.clip(np.round(img * 255.0), 0, 255).astype(np.uint8)
             spec = oiio.ImageSpec(t.width, t.height, img.shape[2], oiio.UINT8)
@@ -747,33 +821,107 @@ class _TextureWriter:
             self.written.append(txp)
 
 
-def _load_tiles(job: _Job, n):
-    per_mesh = [dict() for _ in job.mesh_ids]
+@numba.njit(cache=True, nogil=True)
+def _rows_match_first(a, tol):
+    """Every row of ``a`` (N, C) within ``tol * max(1, |first row|)`` of the first row, per column,
+    in float64; stops at the first row that is not (NaN anywhere: not constant)."""
+    n, c = a.shape
+    a0 = np.empty(c, np.float64)
+    t = np.empty(c, np.float64)
+    for k in range(c):
+        a0[k] = np.float64(a[0, k])
+        t[k] = tol * max(1.0, abs(a0[k]))
+        if not (t[k] >= 0.0):
+            return False
+    for i in range(1, n):
+        for k in range(c):
+            x = np.float64(a[i, k])
+            if not (x - a0[k] <= t[k] and a0[k] - x <= t[k]):
+                return False
+    return True
+
+
+@numba.njit(cache=True, nogil=True)
+def _rows_identical(bits):
+    """Every row of the (N, C) integer view ``bits`` equal to the first (bit for bit)."""
+    n, c = bits.shape
+    for i in range(1, n):
+        for k in range(c):
+            if bits[i, k] != bits[0, k]:
+                return False
+    return True
+
+
+def _is_constant(a, tol=1e-6):
+    """:func:`usdsmits.conversion._is_constant`'s rule (every row within ``tol`` x max(1, |first
+    row|) of the first row; NaN: not constant) in one compiled pass that stops at the first row
+    that differs (a varying texture is usually told apart in its first texels)."""
+    a = np.asarray(a)
+    if a.ndim == 0 or a.shape[0] <= 1:
+        return True
+    if a.dtype not in (np.float32, np.float64):
+        from usdsmits.conversion import _is_constant as slow
+        return slow(a, tol)
+    return bool(_rows_match_first(a.reshape(a.shape[0], -1), float(tol)))
+
+
+def _constants_folded(arrays, count):
+    """``arrays`` with every per-texel array that is constant over the texels (by :func:`_is_constant`)
+    and is ``(N,)`` or ``(N, 3)`` replaced by its first row, so the target writers take it as a
+    constant at once instead of scanning it again (the same value: the row they would take)."""
+    out = {}
+    for key, v in arrays.items():
+        if v.shape[0] == count and (v.ndim == 1 or (v.ndim == 2 and v.shape[1] == 3)) and _is_constant(v):
+            out[key] = v[0].copy()
+        else:
+            out[key] = v
+    return out
+
+
+def _load_tiles(job: _Job, n, results: _Results | None = None):
+    """Per mesh ``(arrays, strings)`` of the complete tile set ``0..n-1``: the tiles this process
+    computed come from ``results`` (the same float32 values their files hold), the others are read
+    from their files (checked against this bake's texel ranges) into the same arrays."""
+    if results is None:
+        results = _Results(job)
     strings = [dict() for _ in job.mesh_ids]
     for k in range(n):
-        with np.load(job.tile_file(k, n)) as z:
-            a, b = (int(x) for x in z["__range__"])
-            if (a, b) != _tile_range(job.total, k, n):
-                raise SmitsError(f"{job.tile_file(k, n)}: texel range {a}..{b} does not match this bake")
-            strs = json.loads(str(z["__strings__"]))
-            for key in z.files:
-                if key.startswith("__"):
-                    continue
-                j, name = key.split("/", 1)
-                per_mesh[int(j)].setdefault(name, []).append(z[key])
-            for key, v in strs.items():
-                j, name = key.split("/", 1)
-                d = strings[int(j)]
-                if not (name == "preview.opacity_mode" and d.get(name) == "presence"):
-                    d[name] = v
+        strs = results.strings.get(k)
+        if strs is None:
+            with np.load(job.tile_file(k, n)) as z:
+                a, b = (int(x) for x in z["__range__"])
+                if (a, b) != _tile_range(job.total, k, n):
+                    raise SmitsError(f"{job.tile_file(k, n)}: texel range {a}..{b} does not match this bake")
+                strs = json.loads(str(z["__strings__"]))
+                for key in z.files:
+                    if key.startswith("__"):
+                        continue
+                    j, name = key.split("/", 1)
+                    j = int(j)
+                    v = z[key]
+                    off = int(job.offsets[j])
+                    lo = max(a, off) - off
+                    if name.endswith(ROW0):     # one row standing for every texel of the mesh in the tile
+                        name = name[:-len(ROW0)]
+                        hi = min(b, int(job.offsets[j + 1])) - off
+                    else:
+                        hi = lo + v.shape[0]
+                    if hi > job.counts[j] or hi <= lo:
+                        raise SmitsError(f"{job.workdir}: mesh {job.mesh_names[j]}: {name} does not fit the "
+                                         f"tile's {job.counts[j]} texels")
+                    results.rows(j, name, lo, hi, v.shape[1:], v.dtype)[:] = v
+        for key, v in strs.items():
+            j, name = key.split("/", 1)
+            d = strings[int(j)]
+            if not (name == "preview.opacity_mode" and d.get(name) == "presence"):
+                d[name] = v
     out = []
     for j in range(len(job.mesh_ids)):
-        arrays = {k: np.concatenate(v) for k, v in per_mesh[j].items()}
-        for k, v in arrays.items():
-            if v.shape[0] != job.counts[j]:
-                raise SmitsError(f"{job.workdir}: mesh {job.mesh_names[j]} has {v.shape[0]} texels of {k}, "
+        for k, filled in results.filled[j].items():
+            if filled != job.counts[j]:
+                raise SmitsError(f"{job.workdir}: mesh {job.mesh_names[j]} has {filled} texels of {k}, "
                                  f"expected {job.counts[j]}")
-        out.append((arrays, strings[j]))
+        out.append((results.arrays[j], strings[j]))
     return out
 
 
@@ -791,17 +939,18 @@ def _params(cls, arrays, prefix, strings, bool_fields=()):
     return cls(**kw)
 
 
-def _assemble(job: _Job, n) -> BakeReport:
+def _assemble(job: _Job, n, results: _Results | None = None) -> BakeReport:
     from pxr import Sdf, Usd, UsdGeom, UsdShade
 
-    from usdsmits.conversion import _is_constant, _mtlx_outputs, _preview_outputs
+    from usdsmits.conversion import _mtlx_outputs, _preview_outputs
     from usdsmits.converters import mtlx_usd, openpbr, preview_surface, preview_usd
     from usdsmits.output_layer import commit_layer, discard_layer, new_layer, relative_asset
     from usdsmits.usd.material import write_material
 
     from concurrent.futures import ThreadPoolExecutor
 
-    data = _load_tiles(job, n)
+    data = _load_tiles(job, n, results)
+    del results
     out = job.output
     s = job.settings
     # texture images are dilated and written on worker threads while the networks are authored
@@ -829,13 +978,15 @@ def _assemble(job: _Job, n) -> BakeReport:
             lighting = arrays.get("lighting")
             # normal map (tangent space, encoded *0.5+0.5)
             nrm = arrays["normal"]
-            flat = np.allclose(nrm, [0.0, 0.0, 1.0], atol=1e-5)
+            flat = _is_constant(nrm, 0.0) and np.allclose(nrm[0], [0.0, 0.0, 1.0], atol=1e-5) or \
+                np.allclose(nrm, [0.0, 0.0, 1.0], atol=1e-5)
             normal_path = None if flat else writer.write(mname, "normal", np.clip(nrm * 0.5 + 0.5, 0, 1))
+            folded = _constants_folded(arrays, count)
             # Smits (single layer): the source of truth, written first (creates the Material)
             graph = _smits_graph(job, mpath, arrays, lighting, normal_path, writer, mname, constants)
             write_material(stage, mpath, graph)
             # UsdPreviewSurface
-            prev = _params(preview_surface.PreviewSurfaceParams, arrays, "preview", strings)
+            prev = _params(preview_surface.PreviewSurfaceParams, folded, "preview", strings)
             if lighting is not None:
                 prev = prev.replace(emissive_color=np.asarray(prev.emissive_color, np.float64) + lighting)
             consts, textures = _preview_outputs(prev, mname, count, writer, normal_path, "st")
@@ -854,9 +1005,10 @@ def _assemble(job: _Job, n) -> BakeReport:
             preview_usd.author_preview_network(layer, mpath, consts, textures)
             constants[f"{mname}:preview"] = {k: v for k, v in consts.items() if k not in textures}
             # OpenPBR
-            opbr = _params(openpbr.OpenPBRParams, arrays, "openpbr", strings, bool_fields=("geometry_thin_walled",))
+            opbr = _params(openpbr.OpenPBRParams, folded, "openpbr", strings, bool_fields=("geometry_thin_walled",))
             if lighting is not None:
-                em = np.asarray(opbr.emission_luminance, np.float64)[:, None] * np.asarray(opbr.emission_color)
+                lum = np.broadcast_to(np.asarray(opbr.emission_luminance, np.float64).reshape(-1), (count,))
+                em = lum[:, None] * np.asarray(opbr.emission_color)
                 em = em + lighting
                 opbr = dataclasses.replace(opbr, emission_luminance=np.ones(count), emission_color=em)
             opbr = dataclasses.replace(opbr, geometry_thin_walled=bool(np.any(np.asarray(opbr.geometry_thin_walled))))
@@ -899,7 +1051,6 @@ def _jsonable(v):
 
 def _smits_graph(job, mpath, arrays, lighting, normal_path, writer, mname, constants):
     """A one-layer Smits MaterialGraph: constants where the fitted values do not vary, else textures."""
-    from usdsmits.conversion import _is_constant
     from usdsmits.model.params import PARAM_SPECS
     from usdsmits.usd.material import SURFACE_INPUTS, Asset, Connection, LayerRecord, MaterialGraph, PatternNode
 
@@ -920,7 +1071,7 @@ def _smits_graph(job, mpath, arrays, lighting, normal_path, writer, mname, const
         return Connection(node.path, node.id, "rgb" if color else "r", node)
 
     def value(key, arr, color, is_bool=False):
-        arr = np.asarray(arr, np.float64)
+        arr = np.asarray(arr)          # float32 tile values (or float64 sums): written as they are
         if is_bool:
             v = bool(np.any(arr > 0.5))
             consts[key] = v

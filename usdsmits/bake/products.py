@@ -293,15 +293,12 @@ def _fields(params, n, prefix, out, strings):
         if isinstance(v, str):
             strings[f"{prefix}.{f.name}"] = v
             continue
-        a = np.asarray(v)
-        if a.dtype == bool:
-            a = a.astype(np.float64)
-        a = a.astype(np.float64)
+        a = np.asarray(v, np.float64)              # no copy of the fits' float64 arrays
         if a.ndim == 0:
-            a = np.full(n, float(a))
+            a = np.broadcast_to(a, (n,))            # read-only views: the caller copies them into its rows
         elif a.ndim == 1 and a.shape[0] != n:      # a (3,) color
-            a = np.tile(a, (n, 1))
-        out[f"{prefix}.{f.name}"] = np.ascontiguousarray(a)
+            a = np.broadcast_to(a, (n, 3))
+        out[f"{prefix}.{f.name}"] = a
 
 
 def material_products(sources, material_index, st, position, width, height, supersample=SUPERSAMPLE):
@@ -337,7 +334,11 @@ def material_products(sources, material_index, st, position, width, height, supe
             part["smits_surface.opacity"] = _bcast(smits.opacity, m)
             part["normal"] = normal
             part["sigma2"] = sigma2
+            whole = m == n          # one material over the run (sel is 0..n-1): the block's arrays as they are
             for k, v in part.items():
+                if whole:
+                    arrays[k] = v
+                    continue
                 if k not in arrays:
                     arrays[k] = np.zeros((n,) + v.shape[1:], np.float64)
                 arrays[k][sel] = v

@@ -462,10 +462,11 @@ def dilate(image, mask, pixels: int | None = None, return_mask: bool = False):
     if pixels is None:
         pixels = default_padding(max(mask.shape))
     rings = int(max(mask.shape)) * 2 if pixels < 0 else int(pixels)
-    out = np.ascontiguousarray(work, dtype=np.float64).copy()
+    out = np.array(work, dtype=np.float64, order="C")       # one copy (the kernel fills it in place)
     filled = _dilate_kernel(out, np.ascontiguousarray(mask), rings) if mask.any() and rings > 0 else mask.copy()
     out = out.astype(img.dtype)
-    out[mask] = work[mask]      # exact, whatever the float64 round trip did
+    if img.dtype.kind not in "f" or img.dtype.itemsize > 8:
+        out[mask] = work[mask]  # exact, whatever the float64 round trip did (floats up to 64 bits come back exact)
     if squeeze:
         out = out[..., 0]
     return (out, filled) if return_mask else out
