@@ -387,3 +387,33 @@ def test_mesh_selection_by_range_and_errors():
         rasterize(scene, "/Nope", 8)
     with pytest.raises(SmitsError, match="st override"):
         rasterize(scene, 0, 8, st=np.zeros((3, 3, 2)))
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("pixels", [0, 1, 3, 16, -1])
+def test_band_dilation_equals_the_full_scan_kernel(dtype, pixels):
+    """The band kernel (float images) gives the full-scan float64 kernel's values bit for bit, and
+    the same filled mask: sparse islands, a thin diagonal, covered texels at the borders, 1 and 3
+    channels, values that round differently in float32."""
+    from usdsmits.bake.raster import _dilate_kernel
+
+    rng = np.random.default_rng(7)
+    h, w = 37, 53
+    mask = rng.random((h, w)) < 0.04
+    mask[np.arange(20), np.arange(20) + 5] = True
+    mask[0, w - 1] = mask[h - 1, 0] = True
+    for nc in (1, 3):
+        img = np.zeros((h, w, nc), dtype)
+        img[mask] = rng.random((int(mask.sum()), nc)) * 3.7 - 1.1
+        out, filled = dilate(img, mask, pixels, return_mask=True)
+        rings = 2 * max(h, w) if pixels < 0 else pixels
+        ref = img.astype(np.float64)
+        ref_filled = _dilate_kernel(ref, mask, rings) if rings > 0 else mask.copy()
+        ref = ref.astype(dtype)
+        assert out.dtype == dtype
+        assert np.array_equal(filled, ref_filled)
+        assert np.array_equal(out.view(np.uint8), ref.view(np.uint8))
+    # no texel covered: nothing changes
+    empty = np.full((5, 6), 0.5, dtype)
+    out, filled = dilate(empty, np.zeros((5, 6), bool), 3, return_mask=True)
+    assert np.array_equal(out, empty) and not filled.any()

@@ -220,7 +220,11 @@ class TileRaster:
             raise SmitsError(f"tile {self.tile}: {values.shape[0]} values for {self.count} texels")
         vals = values.reshape(self.count, -1)
         img = np.full((self.height, self.width, vals.shape[1]), fill, dtype)
-        img[self.row, self.col] = vals
+        if np.dtype(dtype) in (np.float32, np.float64) and vals.dtype in (np.float32, np.float64) and self.count:
+            _scatter_rows(img.reshape(-1, vals.shape[1]), np.ascontiguousarray(self.row),
+                          np.ascontiguousarray(self.col), self.width, np.ascontiguousarray(vals))
+        else:
+            img[self.row, self.col] = vals
         return img
 
 
@@ -255,6 +259,15 @@ class Raster:
 
 # ----------------------------------------------------------------------------------------------
 # kernels
+
+@numba.njit(cache=True, nogil=True)
+def _scatter_rows(img, row, col, width, vals):
+    """``img[row * width + col] = vals`` (the numpy cast of each value to the image's dtype)."""
+    for i in range(row.shape[0]):
+        q = np.int64(row[i]) * width + col[i]
+        for k in range(vals.shape[1]):
+            img[q, k] = vals[i, k]
+
 
 @numba.njit(cache=True, inline="always")
 def _closest_bary(px, py, ax, ay, bx, by, cx, cy):
@@ -444,6 +457,115 @@ def _dilate_kernel(img, filled, rings):
     return cur
 
 
+@numba.njit(cache=True, nogil=True)
+def _dilate_band(img, mask, rings, out):
+    """:func:`_dilate_kernel`'s rings, visiting only the band being filled (not the whole image per
+    ring): ``img`` (H, W, C) float32 or float64 is read, ``out`` (a copy of it) gets the dilated
+    texels.  Dilated values are kept in float64 until the end, neighbours are summed in the same
+    order and each ring reads only the texels filled before it, so the result is the float64
+    kernel's, rounded once.  Returns the filled mask."""
+    h, w, nc = img.shape
+    # state: -1 covered; s >= 1 dilated (slot s - 1); 0 untouched; <= -2 queued for ring -state - 2
+    state = np.zeros((h, w), np.int32)
+    uncovered = 0
+    for r in range(h):
+        for c in range(w):
+            if mask[r, c]:
+                state[r, c] = -1
+            else:
+                uncovered += 1
+    vals = np.empty((max(uncovered, 1), nc), np.float64)
+    slot_ring = np.empty(max(uncovered, 1), np.int32)
+    cand = np.empty(max(uncovered, 1), np.int32)
+    nxt = np.empty(max(uncovered, 1), np.int32)
+    acc = np.zeros(nc, np.float64)
+    ncand = 0
+    if rings > 0:
+        for r in range(h):
+            for c in range(w):
+                if state[r, c] != 0:
+                    continue
+                hit = False
+                for dr in range(-1, 2):
+                    rr = r + dr
+                    if rr < 0 or rr >= h:
+                        continue
+                    for dc in range(-1, 2):
+                        cc = c + dc
+                        if cc >= 0 and cc < w and state[rr, cc] == -1:
+                            hit = True
+                if hit:
+                    state[r, c] = -2
+                    cand[ncand] = r * w + c
+                    ncand += 1
+    nslot = 0
+    for ring in range(rings):
+        if ncand == 0:
+            break
+        first = nslot
+        for q in range(ncand):
+            r = cand[q] // w
+            c = cand[q] - r * w
+            cnt = 0
+            for k in range(nc):
+                acc[k] = 0.0
+            for dr in range(-1, 2):
+                rr = r + dr
+                if rr < 0 or rr >= h:
+                    continue
+                for dc in range(-1, 2):
+                    cc = c + dc
+                    if cc < 0 or cc >= w:
+                        continue
+                    sv = state[rr, cc]
+                    if sv == -1:
+                        cnt += 1
+                        for k in range(nc):
+                            acc[k] += np.float64(img[rr, cc, k])
+                    elif sv >= 1 and slot_ring[sv - 1] < ring:
+                        cnt += 1
+                        for k in range(nc):
+                            acc[k] += vals[sv - 1, k]
+            # every candidate touches a texel filled before this ring
+            for k in range(nc):
+                vals[nslot, k] = acc[k] / cnt
+            slot_ring[nslot] = ring
+            nslot += 1
+        # mark this ring's texels filled, then queue their untouched neighbours for the next ring
+        for q in range(ncand):
+            r = cand[q] // w
+            c = cand[q] - r * w
+            state[r, c] = first + q + 1
+        nn = 0
+        if ring + 1 < rings:
+            for q in range(ncand):
+                r = cand[q] // w
+                c = cand[q] - r * w
+                for dr in range(-1, 2):
+                    rr = r + dr
+                    if rr < 0 or rr >= h:
+                        continue
+                    for dc in range(-1, 2):
+                        cc = c + dc
+                        if cc >= 0 and cc < w and state[rr, cc] == 0:
+                            state[rr, cc] = -(ring + 1) - 2
+                            nxt[nn] = rr * w + cc
+                            nn += 1
+        cand, nxt = nxt, cand
+        ncand = nn
+    filled = np.zeros((h, w), np.bool_)
+    for r in range(h):
+        for c in range(w):
+            sv = state[r, c]
+            if sv == -1:
+                filled[r, c] = True
+            elif sv >= 1:
+                filled[r, c] = True
+                for k in range(nc):
+                    out[r, c, k] = vals[sv - 1, k]
+    return filled
+
+
 def dilate(image, mask, pixels: int | None = None, return_mask: bool = False):
     """Push the values of covered texels outward by ``pixels`` rings (8-neighbourhood).
 
@@ -462,6 +584,14 @@ def dilate(image, mask, pixels: int | None = None, return_mask: bool = False):
     if pixels is None:
         pixels = default_padding(max(mask.shape))
     rings = int(max(mask.shape)) * 2 if pixels < 0 else int(pixels)
+    if work.dtype in (np.float32, np.float64):
+        # the band kernel: same values, only the texels near the charts visited per ring
+        src = np.ascontiguousarray(work)
+        out = src.copy()
+        filled = _dilate_band(src, np.ascontiguousarray(mask), rings, out) if rings > 0 else mask.copy()
+        if squeeze:
+            out = out[..., 0]
+        return (out, filled) if return_mask else out
     out = np.array(work, dtype=np.float64, order="C")       # one copy (the kernel fills it in place)
     filled = _dilate_kernel(out, np.ascontiguousarray(mask), rings) if mask.any() and rings > 0 else mask.copy()
     out = out.astype(img.dtype)
