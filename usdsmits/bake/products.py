@@ -50,9 +50,14 @@ texels use ``F0 = diffuseColor`` and no diffuse.  ``E`` per texel, ``spp`` sampl
   from the integrator's two camera uniforms of the path, in its kernels); the radiance of rays
   that hit a surface is kept (emission and everything reflected there, with global illumination),
   rays that miss every surface (they saw a light or the sky, which the direct part already
-  counts) add nothing; ``E_ind / π`` = the mean.
+  counts) add nothing; ``E_ind / π`` = the mean.  Russian roulette starts at the paths' third
+  segment (:data:`RR_DEPTH`; the renderer's default is the fourth): on the bench scene (a
+  textured ball on a floor) that drops most fourth-segment hits (floor, ball, floor, *ball*,
+  whose textured shading is the costly part) for no measurable noise (per-texel RMS of two
+  seeds, 128² x 64 spp: 0.00906 at 4, 0.00912 at 3, 0.0113 at 2; unbiased at any depth).
 
-Both run per batch of whole texels on the tracer's threads.  Random numbers are hashes of the
+Both run per batch of whole texels on the tracer's threads (a pool and one integrator kept for
+the whole bake, so the threads' buffers are reused from block to block).  Random numbers are hashes of the
 texel's global index and the sample (the integrator's own seeding with pixel = ``texel * spp +
 sample``), so results do not depend on tiling, batches or threads.
 
@@ -80,7 +85,8 @@ SUPERSAMPLE = 2          # sub-texel grid (per axis) for the normal-map variance
 AO_DISTANCE = 0.1        # AO ray length, as a fraction of the scene bounds diagonal
 PRODUCTS = ("material", "lighting", "ao")
 EVAL_BLOCK = 32768       # texels evaluated at once (memory bound; results are pointwise)
-TRACE_BATCH = 1 << 15    # paths traced at once by a lighting worker (results do not depend on it)
+TRACE_BATCH = 1 << 17    # paths traced at once by a lighting worker (results do not depend on it)
+RR_DEPTH = 3             # Russian roulette from the lighting paths' third segment on (see the module text)
 
 
 # ---------------------------------------------------------------------------------------------- hashing
@@ -426,6 +432,7 @@ class Tracer:
         scale = max(self.diagonal, float(np.max(np.abs(b))), 1e-6)
         self.eps = 2e-5 * scale
         self._lights_enc = None
+        self._pool = None
 
     def encoded_lights(self):
         """The lights as the direct-light kernel reads them (:func:`usdsmits.trace._wavefront.encode_lights`
@@ -436,16 +443,38 @@ class Tracer:
         return self._lights_enc
 
     def integrator(self, camera, n_pixels):
+        """The integrator of the lighting paths seen through ``camera`` (a :class:`TexelCamera`).
+
+        One integrator serves every block of a bake: its Embree scene, encoded lights and the
+        worker threads' workspaces (buffers a fresh integrator would allocate and page-fault in
+        again) are made once; a block only sets the camera."""
         if self.shaders is None:
             import warnings
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 self.shaders = self._material_shaders(self.scene, self.stage, warn=False)
-        settings = self._RenderSettings(width=max(1, int(n_pixels)), height=1, spp=1, max_depth=self.max_depth,
-                                        seed=self.seed, threads=self.threads)
-        integ = self._Integrator(self.scene, self.lights, self.shaders, camera, settings)
-        integ.camera_sees_sky = False       # the lighting product keeps the paths that hit a surface
+        integ = self._integ
+        if integ is None or len(integ.shaders) != len(self.shaders) or \
+                any(a is not b for a, b in zip(integ.shaders, self.shaders)):
+            settings = self._RenderSettings(width=max(1, int(n_pixels)), height=1, spp=1, max_depth=self.max_depth,
+                                            seed=self.seed, threads=self.threads, rr_depth=RR_DEPTH)
+            integ = self._Integrator(self.scene, self.lights, self.shaders, camera, settings)
+            integ.camera_sees_sky = False       # the lighting product keeps the paths that hit a surface
+            self._integ = integ
+        integ.camera = camera
+        integ.s.width = max(1, int(n_pixels))
         return integ
+
+    def map(self, fn, items):
+        """``fn`` over ``items`` on the tracer's worker threads (a pool kept for the whole bake, so
+        the threads' workspaces are reused from block to block), in order; inline with one thread."""
+        items = list(items)
+        if self.threads <= 1 or len(items) <= 1:
+            return [fn(x) for x in items]
+        if self._pool is None:
+            from concurrent.futures import ThreadPoolExecutor
+            self._pool = ThreadPoolExecutor(max_workers=self.threads, thread_name_prefix="usdsmits-trace")
+        return [f.result() for f in [self._pool.submit(fn, x) for x in items]]
 
     def side_normals(self, normal, triangle):
         """Geometric normals turned to the shading normal's side."""
@@ -496,8 +525,6 @@ def _direct_light(tracer: Tracer, integ, first_texel, a, b, org, nrm, out, ws):
 
 def lighting_product(tracer: Tracer, first_texel, position, normal, tangent, triangle, albedo, progress=None):
     """Per-texel view-independent outgoing radiance (N, 3) and the mean incoming radiance (N, 3)."""
-    from concurrent.futures import ThreadPoolExecutor
-
     from usdsmits.trace import _wavefront as _wf
 
     n = len(position)
@@ -529,13 +556,7 @@ def lighting_product(tracer: Tracer, first_texel, position, normal, tangent, tri
         if progress is not None:
             progress(b - a)
 
-    if tracer.threads > 1 and len(batches) > 1:
-        with ThreadPoolExecutor(max_workers=tracer.threads) as pool:
-            for fut in [pool.submit(work, bb) for bb in batches]:
-                fut.result()
-    else:
-        for bb in batches:
-            work(bb)
+    tracer.map(work, batches)
     mean_radiance = direct / math.pi + indirect
     return mean_radiance * albedo, mean_radiance
 
