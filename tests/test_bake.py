@@ -293,3 +293,48 @@ def test_lighting_and_ao_of_a_lit_plane(tmp_path):
     assert prev["occlusion"] == pytest.approx(1.0, abs=1e-6)
     from usdsmits.usd.validate import validate_stage
     assert [f for f in validate_stage(str(out / "Root_standin.usda")) if f.severity == "error"] == []
+
+
+def test_tiles_in_memory_equal_their_files(ball, tmp_path):
+    """The assembly's in-memory tile values are the values the tile files hold (a value the same over
+    a tile is stored once and repeated on load), strings included."""
+    from usdsmits.bake.job import ROW0, _compute_tile, _Job, _load_tiles, _Results
+
+    job = _Job(ball, tmp_path, None, BakeSettings(resolution=RES).check(), 1)
+    res, box = _Results(job), {}
+    for k in range(3):
+        _compute_tile(job, k, 3, box, None, res)
+    mem = _load_tiles(job, 3, res)
+    disk = _load_tiles(job, 3)
+    with np.load(job.tile_file(0, 3)) as z:
+        stored = list(z.files)
+    assert any(key.endswith(ROW0) for key in stored)          # painted_metal has per-tile constants
+    assert any(not key.startswith("__") and not key.endswith(ROW0) for key in stored)
+    assert len(mem) == len(disk) == 1
+    (am, sm), (ad, sd) = mem[0], disk[0]
+    assert sm == sd and sorted(am) == sorted(ad)
+    for key in am:
+        assert am[key].dtype == np.float32 and am[key].shape[0] == job.counts[0]
+        assert np.array_equal(am[key].view(np.uint32), ad[key].view(np.uint32)), key
+
+
+def test_compiled_constant_rule_is_conversions():
+    from usdsmits.bake.job import _is_constant
+    from usdsmits.conversion import _is_constant as ref
+
+    rng = np.random.default_rng(3)
+    cases = [np.full(50, 0.3), np.full((40, 3), [0.1, 2.0, -5.0]), np.zeros((1, 3)), np.zeros(0)]
+    base = np.full((30, 3), [0.5, 1e3, -2.0])
+    for tol_step in (0.5e-6, 0.99e-6, 1.01e-6, 3e-6):
+        for col in range(3):
+            a = base.copy()
+            a[17, col] += tol_step * max(1.0, abs(base[0, col]))
+            cases += [a, a.astype(np.float32), -a]
+    nan = np.full(10, 0.2)
+    nan[4] = np.nan
+    first_nan = np.full(10, 0.2)
+    first_nan[0] = np.nan
+    cases += [nan, first_nan, np.full(8, np.inf), rng.random(100), rng.random((100, 3)).astype(np.float32)]
+    for a in cases:
+        for tol in (1e-6, 0.0, 1e-3):
+            assert _is_constant(a, tol) == ref(a, tol), (a, tol)

@@ -440,3 +440,45 @@ def test_primvar_reader_matrix_reads_4x4_and_falls_back_to_identity():
     with pytest.warns(UserWarning, match="missing_xf"):
         fb = PrimvarReader("missing_xf", "matrix").evaluate(points)
     np.testing.assert_array_equal(fb, np.tile(np.eye(4), (n, 1, 1)))
+
+
+def test_with_st_checks_only_the_new_arrays_and_equals_a_fresh_set():
+    rng = np.random.default_rng(5)
+    n = 20
+    p = ShadingPoints(st=rng.random((n, 2)), dst_dx=rng.random((n, 2)), dst_dy=rng.random((n, 2)),
+                      position=rng.random((n, 3)), primvars={"uv2": rng.random((n, 2))})
+    st = rng.random((n, 2))
+    q = p.with_st(st)
+    assert np.array_equal(q.st, st) and q.dst_dx is p.dst_dx and q.position is p.position
+    assert q.primvars is not p.primvars and np.array_equal(q.primvars["uv2"], p.primvars["uv2"])
+    r = p.with_st(st, np.zeros((n, 2)), np.ones((n, 2)))
+    fresh = ShadingPoints(st=st, dst_dx=np.zeros((n, 2)), dst_dy=np.ones((n, 2)), position=p.position,
+                          primvars=p.primvars)
+    for name in ("st", "dst_dx", "dst_dy", "position", "normal", "tangent", "bitangent"):
+        assert np.array_equal(getattr(r, name), getattr(fresh, name)), name
+    bad = st.copy()
+    bad[3, 1] = np.nan
+    with pytest.raises(SmitsError, match="st: non-finite value at point 3"):
+        p.with_st(bad)
+    with pytest.raises(SmitsError, match="dst_dx"):
+        p.with_st(st, np.zeros((n, 3)))
+    with pytest.raises(SmitsError):
+        p.with_st(rng.random((n + 1, 2)))          # a new length: every array must match it
+
+
+@pytest.mark.parametrize("channels", [1, 2, 3, 4])
+def test_compiled_finish_equals_the_numpy_expansion(channels):
+    """UVTexture's compiled raw path (channel expansion, * scale + bias) gives numpy's values."""
+    from usdsmits.patterns.texture import _expand_scale_bias
+
+    rng = np.random.default_rng(channels)
+    raw = rng.random((257, channels)).astype(np.float32)
+    scale = np.array([2.0, -1.5, 0.3, 1.1])
+    bias = np.array([-1.0, 0.25, 0.1, -0.05])
+    out = np.empty((257, 4))
+    _expand_scale_bias(raw, scale, bias, out)
+    rgba = np.empty((257, 4))
+    src = raw.astype(np.float64)
+    rgba[:, :3] = src[:, :1] if channels <= 2 else src[:, :3]
+    rgba[:, 3] = 1.0 if channels in (1, 3) else src[:, 1 if channels == 2 else 3]
+    assert np.array_equal(out, rgba * scale + bias)

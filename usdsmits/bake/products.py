@@ -155,6 +155,7 @@ class MaterialSource:
         self.varnames = set()
         self.normal_mapped = False
         self.mapped_layers = []
+        self._compiled = None
         if graph is not None:
             from usdsmits.conversion import _graph_textures
             from usdsmits.usd.material import Connection
@@ -175,7 +176,9 @@ class MaterialSource:
         dy[:, 1] = fy
         pts = ShadingPoints(st=st, dst_dx=dx, dst_dy=dy, position=position,
                             primvars={v: st for v in self.varnames if v and v != "st"})
-        return self.graph.evaluate(pts)
+        if self._compiled is None:       # the pattern nodes' evaluators built once (graph.evaluate's result)
+            self._compiled = self.graph.compile()
+        return self._compiled.evaluate(pts)
 
 
 def material_sources(scene, stage):

@@ -9,6 +9,7 @@ frame (tangent +X, bitangent +Y, normal +Z).
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -101,6 +102,16 @@ class ShadingPoints:
 
     def with_st(self, st, dst_dx=None, dst_dy=None) -> "ShadingPoints":
         """A copy with new texture coordinates (and derivatives, if given)."""
+        st_arr = np.asarray(st) if st is not None else None
+        if st_arr is not None and st_arr.shape == (self.n, 2):
+            # the other arrays were checked when this set was made: check only the new ones
+            out = copy.copy(self)
+            n = self.n
+            out.st = _as_array("st", st_arr, n, 2, 0.0)
+            out.dst_dx = self.dst_dx if dst_dx is None else _as_array("dst_dx", dst_dx, n, 2, 0.0)
+            out.dst_dy = self.dst_dy if dst_dy is None else _as_array("dst_dy", dst_dy, n, 2, 0.0)
+            out.primvars = dict(self.primvars)
+            return out
         return replace(
             self, st=st,
             dst_dx=self.dst_dx if dst_dx is None else dst_dx,

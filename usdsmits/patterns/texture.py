@@ -26,6 +26,7 @@ import re
 import threading
 import warnings
 
+import numba
 import numpy as np
 
 from usdsmits.errors import SmitsError
@@ -184,6 +185,28 @@ def _vec4(name, value):
     return v
 
 
+@numba.njit(cache=True, nogil=True)
+def _expand_scale_bias(raw, scale, bias, out):
+    """(n, C) filtered channels -> (n, 4) rgba (1 channel: rgb = r, a = 1; 2: rgb = first, a =
+    second; 3: a = 1; 4+: the first four), each widened to float64, then ``* scale + bias``."""
+    n, c = raw.shape
+    for i in range(n):
+        if c == 1:
+            v = np.float64(raw[i, 0])
+            r, g, b, a = v, v, v, 1.0
+        elif c == 2:
+            v = np.float64(raw[i, 0])
+            r, g, b, a = v, v, v, np.float64(raw[i, 1])
+        elif c == 3:
+            r, g, b, a = np.float64(raw[i, 0]), np.float64(raw[i, 1]), np.float64(raw[i, 2]), 1.0
+        else:
+            r, g, b, a = np.float64(raw[i, 0]), np.float64(raw[i, 1]), np.float64(raw[i, 2]), np.float64(raw[i, 3])
+        out[i, 0] = r * scale[0] + bias[0]
+        out[i, 1] = g * scale[1] + bias[1]
+        out[i, 2] = b * scale[2] + bias[2]
+        out[i, 3] = a * scale[3] + bias[3]
+
+
 class UVTexture:
     """``UsdUVTexture`` (inputs as in usdShaders' shaderDefs.usda).
 
@@ -294,10 +317,16 @@ class UVTexture:
                 return None
             with _lock:
                 _mip_cache[key] = mip
-        return mip.lookup(st, dx, dy, wraps[0], wraps[1]).astype(np.float64)
+        return mip.lookup(st, dx, dy, wraps[0], wraps[1])       # float32 (n, C); _finish widens it
 
     def _finish(self, raw, info):
         """Raw filtered channels (n, C) -> (n, 4) rgba in the working space, scaled and biased."""
+        src = self.source_space(info)
+        if src == "raw" and raw.dtype in (np.float32, np.float64) and raw.shape[0]:
+            # one compiled pass: the channel expansion and value * scale + bias of the lines below
+            out = np.empty((raw.shape[0], 4), dtype=np.float64)
+            _expand_scale_bias(np.ascontiguousarray(raw), self.scale, self.bias, out)
+            return out
         n, c = raw.shape
         rgba = np.empty((n, 4), dtype=np.float64)
         if c == 1:

@@ -103,7 +103,9 @@ class _Evaluator:
             obj = self.build(node)
             if ident == "UsdUVTexture":
                 st, dx, dy = self.st_of(node)
-                out = obj.outputs(self.points.with_st(st, dx, dy), fast=self.fast)
+                p = self.points
+                pts = p if (st is p.st and dx is p.dst_dx and dy is p.dst_dy) else p.with_st(st, dx, dy)
+                out = obj.outputs(pts, fast=self.fast)
             elif ident.startswith("UsdPrimvarReader_"):
                 if obj.varname == "st" and "st" not in self.points.primvars:
                     out = {"result": self.points.st, "_dx": self.points.dst_dx, "_dy": self.points.dst_dy}
