@@ -493,8 +493,8 @@ class _Results:
 
 def _compute_tile(job: _Job, k, n, tracer_box, progress, results: _Results | None = None):
     """Bake tile ``k`` of ``n`` into its tile file (and, with ``results``, into those arrays)."""
-    from usdsmits.bake.products import (EVAL_BLOCK, Tracer, ao_product, fitted_albedo, lighting_product,
-                                        material_products, material_sources)
+    from usdsmits.bake.products import (EVAL_BLOCK, Tracer, ao_product, fitted_albedo, material_products,
+                                        material_sources, start_lighting)
 
     a, b = _tile_range(job.total, k, n)
     s = job.settings
@@ -527,12 +527,13 @@ def _compute_tile(job: _Job, k, n, tracer_box, progress, results: _Results | Non
             c1 = min(hi, c0 + EVAL_BLOCK)
             sl = slice(c0 - off, c1 - off)
             tri = tex["triangle"][sl]
+            if "lighting" in s.products:        # traced on the tracer's threads while the material is evaluated
+                lighting = start_lighting(tracer_box["tracer"], c0, tex["position"][sl], tex["normal"][sl],
+                                          tex["tangent"][sl], tri)
             arrays, strs = material_products(sources, job.scene.material[tri], tex["st"][sl], tex["position"][sl],
                                              r.width, r.height, s.supersample)
             if "lighting" in s.products:
-                alb = fitted_albedo(arrays)
-                arrays["lighting"], arrays["radiance"] = lighting_product(
-                    tracer_box["tracer"], c0, tex["position"][sl], tex["normal"][sl], tex["tangent"][sl], tri, alb)
+                arrays["lighting"], arrays["radiance"] = lighting(fitted_albedo(arrays))
             if "ao" in s.products:
                 arrays["ao"] = ao_product(tracer_box["tracer"], c0, tex["position"][sl], tex["normal"][sl],
                                           tex["tangent"][sl], tri)

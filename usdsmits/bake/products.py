@@ -79,7 +79,7 @@ import numpy as np
 from usdsmits.errors import SmitsError
 
 __all__ = ["SUPERSAMPLE", "AO_DISTANCE", "PRODUCTS", "MaterialSource", "material_sources", "material_products",
-           "lighting_product", "ao_product", "fold_variance", "fitted_albedo"]
+           "lighting_product", "start_lighting", "ao_product", "fold_variance", "fitted_albedo"]
 
 SUPERSAMPLE = 2          # sub-texel grid (per axis) for the normal-map variance
 AO_DISTANCE = 0.1        # AO ray length, as a fraction of the scene bounds diagonal
@@ -469,15 +469,23 @@ class Tracer:
         return integ
 
     def map(self, fn, items):
-        """``fn`` over ``items`` on the tracer's worker threads (a pool kept for the whole bake, so
-        the threads' workspaces are reused from block to block), in order; inline with one thread."""
+        """``fn`` over ``items`` on the tracer's worker threads, in order (see :meth:`submit`)."""
+        return self.submit(fn, items)()
+
+    def submit(self, fn, items):
+        """Start ``fn`` over ``items`` on the tracer's worker threads (a pool kept for the whole
+        bake, so the threads' workspaces are reused from block to block); returns a function that
+        waits for them and returns their results in order.  With one thread (or one item) the
+        calls run here, at once."""
         items = list(items)
         if self.threads <= 1 or len(items) <= 1:
-            return [fn(x) for x in items]
+            done = [fn(x) for x in items]
+            return lambda: done
         if self._pool is None:
             from concurrent.futures import ThreadPoolExecutor
             self._pool = ThreadPoolExecutor(max_workers=self.threads, thread_name_prefix="usdsmits-trace")
-        return [f.result() for f in [self._pool.submit(fn, x) for x in items]]
+        futures = [self._pool.submit(fn, x) for x in items]
+        return lambda: [f.result() for f in futures]
 
     def side_normals(self, normal, triangle):
         """Geometric normals turned to the shading normal's side."""
@@ -528,12 +536,20 @@ def _direct_light(tracer: Tracer, integ, first_texel, a, b, org, nrm, out, ws):
 
 def lighting_product(tracer: Tracer, first_texel, position, normal, tangent, triangle, albedo, progress=None):
     """Per-texel view-independent outgoing radiance (N, 3) and the mean incoming radiance (N, 3)."""
+    return start_lighting(tracer, first_texel, position, normal, tangent, triangle, progress)(albedo)
+
+
+def start_lighting(tracer: Tracer, first_texel, position, normal, tangent, triangle, progress=None):
+    """:func:`lighting_product` in two steps: the paths are started on the tracer's worker threads
+    (so the caller can evaluate the texels' material meanwhile); the returned ``finish(albedo)``
+    waits for them and returns ``(radiance * albedo, radiance)``.  One block at a time: finish a
+    block before starting the next (they share the tracer's integrator)."""
     from usdsmits.trace import _wavefront as _wf
 
     n = len(position)
     spp = tracer.spp
     if n == 0:
-        return np.zeros((0, 3)), np.zeros((0, 3))
+        return lambda albedo: (np.zeros((0, 3)), np.zeros((0, 3)))
     nrm = normal.astype(np.float64)
     nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-30)
     nrm = np.ascontiguousarray(nrm)
@@ -559,9 +575,14 @@ def lighting_product(tracer: Tracer, first_texel, position, normal, tangent, tri
         if progress is not None:
             progress(b - a)
 
-    tracer.map(work, batches)
-    mean_radiance = direct / math.pi + indirect
-    return mean_radiance * albedo, mean_radiance
+    wait = tracer.submit(work, batches)
+
+    def finish(albedo):
+        wait()
+        mean_radiance = direct / math.pi + indirect
+        return mean_radiance * albedo, mean_radiance
+
+    return finish
 
 
 def ao_product(tracer: Tracer, first_texel, position, normal, tangent, triangle):
