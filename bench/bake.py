@@ -1,7 +1,8 @@
 """Standin bake speed: the ``material`` and ``lighting`` products, and MaterialX's TextureBaker.
 
-Prints one JSON line per figure (``figure``, ``seconds``, ``texels``, ``texels_per_s``, ``target_s``,
-``met``, and what was baked):
+Prints one JSON line per figure (``figure``, ``seconds`` (wall), ``cpu_s`` (process CPU of the
+timed bake, all threads: the figure to compare on a shared, loaded machine), ``texels``,
+``texels_per_s``, ``target_s``, ``met``, and what was baked):
 
 * ``material``: :func:`usdsmits.bake.bake` of the five-layer textured example
   (``examples/materials/painted_metal.usda``: base metal, rust, dirt, oil and a decal with texture
@@ -124,8 +125,9 @@ def timed_bake(scene, out, resolution, products, spp, threads):
     from usdsmits.bake.job import BakeSettings, bake
 
     settings = BakeSettings(resolution=resolution, products=tuple(products), spp=spp)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     rep = bake(scene, out, prim="/Root/Ball", settings=settings, threads=threads, force=True, progress=False)
+    timed_bake.cpu_s = time.process_time() - c0
     return time.perf_counter() - t0, rep
 
 
@@ -252,6 +254,7 @@ def main(argv=None):
             secs, rep = timed_bake(bare, os.path.join(work, "material"), args.resolution, ("material",), 1,
                                    args.threads)
             emit(dict(figure="material", resolution=args.resolution, products="material", seconds=round(secs, 3),
+                      cpu_s=round(timed_bake.cpu_s, 3),
                       texels=rep.texels, texels_per_s=round(rep.texels / secs), textures=len(rep.textures),
                       target_s=MATERIAL_TARGET_S, met=secs <= MATERIAL_TARGET_S, **common))
         if "lighting" not in skip:
@@ -263,7 +266,7 @@ def main(argv=None):
             secs, rep = timed_bake(lit, os.path.join(work, "lighting"), args.lighting_resolution,
                                    ("material", "lighting"), args.spp, args.threads)
             emit(dict(figure="lighting", resolution=args.lighting_resolution, products="material,lighting",
-                      spp=args.spp, seconds=round(secs, 3), material_part_s=None if mat_s is None else round(mat_s, 3), texels=rep.texels,
+                      spp=args.spp, seconds=round(secs, 3), cpu_s=round(timed_bake.cpu_s, 3), material_part_s=None if mat_s is None else round(mat_s, 3), texels=rep.texels,
                       texels_per_s=round(rep.texels / secs), samples_per_s=round(rep.texels * args.spp / secs),
                       target_s=LIGHTING_TARGET_S, met=secs <= LIGHTING_TARGET_S,
                       scene="sphere on a floor, lat-long sky dome + 8° distant key light", **common))

@@ -866,13 +866,15 @@ def _is_constant(a, tol=1e-6):
     return bool(_rows_match_first(a.reshape(a.shape[0], -1), float(tol)))
 
 
-def _constants_folded(arrays, count):
+def _constants_folded(arrays, count, colors=()):
     """``arrays`` with every per-texel array that is constant over the texels (by :func:`_is_constant`)
-    and is ``(N,)`` or ``(N, 3)`` replaced by its first row, so the target writers take it as a
-    constant at once instead of scanning it again (the same value: the row they would take)."""
+    and is ``(N,)``, or ``(N, 3)`` with its key in ``colors``, replaced by its first row, so the
+    target writers take it as a constant at once instead of scanning it again (the same value: the
+    row they would take; a (3,) value reads as a constant only for a color field)."""
     out = {}
     for key, v in arrays.items():
-        if v.shape[0] == count and (v.ndim == 1 or (v.ndim == 2 and v.shape[1] == 3)) and _is_constant(v):
+        if v.shape[0] == count and (v.ndim == 1 or (v.ndim == 2 and v.shape[1] == 3 and key in colors)) \
+                and _is_constant(v):
             out[key] = v[0].copy()
         else:
             out[key] = v
@@ -943,7 +945,7 @@ def _params(cls, arrays, prefix, strings, bool_fields=()):
 def _assemble(job: _Job, n, results: _Results | None = None) -> BakeReport:
     from pxr import Sdf, Usd, UsdGeom, UsdShade
 
-    from usdsmits.conversion import _mtlx_outputs, _preview_outputs
+    from usdsmits.conversion import _color_fields, _mtlx_outputs, _preview_outputs
     from usdsmits.converters import mtlx_usd, openpbr, preview_surface, preview_usd
     from usdsmits.output_layer import commit_layer, discard_layer, new_layer, relative_asset
     from usdsmits.usd.material import write_material
@@ -952,6 +954,9 @@ def _assemble(job: _Job, n, results: _Results | None = None) -> BakeReport:
 
     data = _load_tiles(job, n, results)
     del results
+    colors = {f"{prefix}.{name}" for prefix, cls in (("preview", preview_surface.PreviewSurfaceParams),
+                                                     ("openpbr", openpbr.OpenPBRParams))
+              for name in _color_fields(cls())}
     out = job.output
     s = job.settings
     # texture images are dilated and written on worker threads while the networks are authored
@@ -982,7 +987,7 @@ def _assemble(job: _Job, n, results: _Results | None = None) -> BakeReport:
             flat = _is_constant(nrm, 0.0) and np.allclose(nrm[0], [0.0, 0.0, 1.0], atol=1e-5) or \
                 np.allclose(nrm, [0.0, 0.0, 1.0], atol=1e-5)
             normal_path = None if flat else writer.write(mname, "normal", np.clip(nrm * 0.5 + 0.5, 0, 1))
-            folded = _constants_folded(arrays, count)
+            folded = _constants_folded(arrays, count, colors)
             # Smits (single layer): the source of truth, written first (creates the Material)
             graph = _smits_graph(job, mpath, arrays, lighting, normal_path, writer, mname, constants)
             write_material(stage, mpath, graph)
