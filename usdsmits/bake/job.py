@@ -362,8 +362,12 @@ class _Job:
         if j not in self._texels:
             r = self.rasters[j]
             tiles = [r.tiles[t] for t in sorted(r.tiles)]
-            cat = lambda key: np.concatenate([getattr(t, key) for t in tiles])  # noqa: E731
-            self._texels[j] = dict(st=cat("st").astype(np.float64), position=cat("position"),
+
+            def cat(key):           # one UDIM tile: its arrays as they are (read only here), no copy
+                return getattr(tiles[0], key) if len(tiles) == 1 else \
+                    np.concatenate([getattr(t, key) for t in tiles])
+
+            self._texels[j] = dict(st=np.asarray(cat("st"), np.float64), position=cat("position"),
                                    normal=cat("normal"), tangent=cat("tangent"), triangle=cat("triangle"))
         return self._texels[j]
 
