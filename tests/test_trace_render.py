@@ -661,3 +661,54 @@ def test_lighting_product_direct_light_and_determinism(tmp_path, monkeypatch):
     want /= 6
     np.testing.assert_array_equal(got, want)
     assert 0 < np.mean(got > 0)
+
+
+def test_lighting_bake_tiles_blocks_and_threads_give_the_same_standin(tmp_path, monkeypatch):
+    """A ``material,lighting`` bake of a textured ball on a lit floor (the bench scene, small):
+    baked at once on two threads (its lighting traced while the main thread fits the material,
+    one integrator and worker pool for all blocks) equals the same bake in two work tiles on one
+    thread with small blocks and batches, merged -- every texture pixel and the layer."""
+    import sys as _sys
+
+    import OpenImageIO as oiio
+
+    import usdsmits.bake.products as P
+    from usdsmits.bake.job import BakeSettings, bake, merge
+
+    _sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "bench"))
+    from bake import write_scene
+
+    scene = write_scene(str(tmp_path / "lit.usda"), 1500, lit=True)
+    settings = BakeSettings(resolution=24, products=("material", "lighting"), spp=4, max_depth=4)
+
+    def outputs(folder):
+        got = {}
+        for root, _dirs, files in os.walk(folder):
+            if ".work" in root:
+                continue
+            for f in files:
+                p = os.path.join(root, f)
+                if f.endswith(".usda"):
+                    import re
+                    got[os.path.relpath(p, folder)] = re.sub(r'bakedAt = "[^"]*"', "", open(p).read())
+                else:
+                    got[os.path.relpath(p, folder)] = oiio.ImageBuf(p).get_pixels(oiio.FLOAT)
+        return got
+
+    one = tmp_path / "one"
+    rep = bake(scene, one, prim="/Root/Ball", settings=settings, threads=2, progress=False)
+    assert rep.status == "baked" and any("emissive" in os.path.basename(t) for t in rep.textures)
+    monkeypatch.setattr(P, "EVAL_BLOCK", 97)           # several lighting blocks per tile
+    monkeypatch.setattr(P, "TRACE_BATCH", 4 * 13)      # several batches per block
+    split = tmp_path / "split"
+    for k in (1, 0):
+        assert bake(scene, split, prim="/Root/Ball", settings=settings, tile=(k, 2), threads=1,
+                    progress=False).status == "tile"
+    assert merge(split).status == "merged"
+    a, b = outputs(one), outputs(split)
+    assert sorted(a) == sorted(b)
+    for key in a:
+        if isinstance(a[key], str):
+            assert a[key] == b[key], key
+        else:
+            assert np.array_equal(a[key], b[key]), key
