@@ -49,6 +49,21 @@ fitted Schlick pair, base_color = F0 / specular_weight, specular_color (the tint
 curve at μ = 1/7. Both targets add Kulla–Conty multiple scattering to metals; the fitted colors
 are divided by its share (:func:`_ms_scale`). The inverse maps apply the same relations backwards.
 
+*OpenPBR albedo refit.* The closed form above matches each highlight's energy as a whole; the
+directional albedo over view cosines (grazing ones included) is what it leaves off: Smits' lobes
+are normalized to keep their albedo up to grazing, single-scattering GGX is not. So for OpenPBR,
+at uncoated points with metalness > 0 (partly metallic ones only where the stack has no coat
+layer), the colors are refitted per point to the source's directional albedo on the 16 GL view
+cosines (``_smits_albedo_nodes``: the diffuse in closed form, highlights from the model's own
+A / B tables) by ridge-regularized linear least squares, anchored at the closed form's values
+(``REFIT_RIDGE``, ``REFIT_RIDGE_METAL``): metals in (specular_weight·F0, specular_weight·F82 term,
+specular_weight) with the target albedo from ``microfacet._schlick_tables`` (GGX moments of
+(1 − h·wo)⁵ and (h·wo)(1 − h·wo)⁶, Kulla–Conty share from the previous iterate); partly metallic
+points in (base_color, specular_color) per channel for each of a few specular IORs and weights,
+the least residual winning. ``openpbr_to_smits`` takes fixed-point steps so that this refit gives
+its OpenPBR parameters back (round trips). Dielectrics keep the closed form (their refit lowered
+the albedo error but raised the BSDF L1).
+
 *Inverse fits and roughness.* ``preview_to_smits`` / ``openpbr_to_smits`` keep the Smits roughness
 ρ ≤ ``RHO_MAX`` (at ρ = 1, r = ρ² = 1 leaves no highlight energy; rough targets once came back
 black) and set the cone with the size cheats; the cone comes from the exact inverse of the
@@ -1449,7 +1464,8 @@ def _stack_scalars(src, P):
     (metallic share, transmission, thin, transmission color), per point."""
     st = _stack_of(src)
     out = dict(metallic=None, transmission=np.zeros(P), transmission_color=np.ones((P, 3)), thin=np.zeros(P, bool),
-               diffuse_normal=False, normal=False, coat_color=np.ones((P, 3)), specular_tint=False)
+               diffuse_normal=False, normal=False, coat_color=np.ones((P, 3)), specular_tint=False,
+               coated=np.zeros(P, bool))
     if st is None:
         return out
     m, tint = np.empty(P), np.zeros(P, bool)
@@ -1459,6 +1475,7 @@ def _stack_scalars(src, P):
         a = _layer_rows(layer.presence if k else 1.0, P, f64)
         if layer.mode == "coat" and k:
             _nb_coat_scalars(a, _layer_rows(prm.transmission_color, P, f64, True), out["coat_color"])
+            out["coated"] = out["coated"] | np.broadcast_to(a > 0, (P,))
             continue
         _nb_over_scalars(k == 0, a, _layer_rows(prm.metallic, P, f64), _layer_rows(prm.transmission, P, f64),
                          _layer_rows(prm.transmission_color, P, f64, True), _layer_rows(prm.thin, P, np.bool_),
@@ -1575,6 +1592,37 @@ def _mu_tables():
     return mf._tables(), q, mf._R, mf._avg_table(), (float(_I_GG), float(_I_G1))
 
 
+def _smits_albedo_nodes(desc):
+    """(P, GL nodes, 3) directional albedo of the source's front reflected lobes on the fits' view
+    cosines (:data:`_GLMU`): the diffuse (C⊥·g(μo)·g(μi) + C∥)·μi/π has albedo C⊥·g(μo)·20/21 + C∥
+    (g(μ) = 1 − (1 − μ)⁵), a normalized highlight C⊥·A(μ; p) + (C∥ − C⊥)·B(μ; p) with the model's
+    own tables (``usdsmits.model.tables``: A the albedo its normalization reaches, B the Schlick
+    blend), bilinear in (√μ, ln p)."""
+    from usdsmits.model.tables import highlight_tables
+
+    ht = highlight_tables()
+    Dp, Dq = desc["D"]
+    mu = _GLMU
+    out = Dp[:, None, :] * (_G * (20.0 / 21.0))[None, :, None] + Dq[:, None, :]
+    fx = np.clip((np.sqrt(mu) - ht.x[0]) / (ht.x[1] - ht.x[0]), 0.0, ht.n_x - 1 - 1e-9)
+    i = fx.astype(np.int64)
+    a = (fx - i)[None, :]
+    for h in range(desc["Hc"].shape[0]):
+        lp = np.log(np.maximum(K.cone_to_exponent(desc["Hc"][h]), 1e-300))
+        fp = np.clip((lp - ht.log_p_min) / ht.log_p_step, 0.0, ht.n_p - 1 - 1e-9)
+        j = fp.astype(np.int64)[:, None]
+        b = (fp - np.floor(fp))[:, None]
+
+        def at(T):
+            return ((1 - a) * (1 - b) * T[j, i] + a * (1 - b) * T[j, i + 1] + (1 - a) * b * T[j + 1, i]
+                    + a * b * T[j + 1, i + 1])
+
+        A, B = at(ht.albedo), at(ht.fresnel)
+        cp, cq = desc["Hp"][h], desc["Hq"][h]
+        out = out + cp[:, None, :] * A[..., None] + (cq - cp)[:, None, :] * B[..., None]
+    return np.ascontiguousarray(out)
+
+
 @lru_cache(maxsize=1)
 def _lum_weights():
     return tuple(float(x) for x in K.LUMINANCE_REC709)
@@ -1638,18 +1686,23 @@ def _mx_fit(src, model_name, lobes=None):
     Dp, Dq = desc["D"]
     c3 = lambda: np.empty((P, 3))  # noqa: E731
     base_color, spec_color, f0, f90 = c3(), c3(), c3(), c3()
-    sv = np.empty((P, 9))
+    sv = np.empty((P, 10))
     flags = np.empty((P, len(_MX_FLAGS)), dtype=np.bool_)
     metallic = sc["metallic"]
     m_in = np.zeros(P) if metallic is None else np.ascontiguousarray(np.broadcast_to(metallic, (P,)), dtype=np.float64)
-    _nb_mx_fit(_family_buffer("mx"), *_mu_tables(), _lum_weights(), {"openpbr": 0, "ss": 1}.get(model_name, 2),
+    model = {"openpbr": 0, "ss": 1}.get(model_name, 2)
+    # OpenPBR's colors are refitted to the source's directional albedo ("OpenPBR albedo refit", module docstring)
+    salb = _smits_albedo_nodes(desc) if model == 0 else np.zeros((P, _GLMU.size, 3))
+    _nb_mx_fit(_family_buffer("mx"), *_mu_tables(), _lum_weights(), model,
                desc["Hp"], desc["Hq"], desc["Hc"], desc["He"], desc["Hi"], desc["Hf"], desc["order"], Dp, Dq,
                _metal_hint(sc, P), m_in,
                np.ascontiguousarray(np.broadcast_to(sc["transmission"], (P,)), dtype=np.float64),
-               _hl_scratch(desc), np.empty((6, _GLMU.size)), base_color, spec_color, f0, f90, sv, flags)
+               _hl_scratch(desc), np.empty((6, _GLMU.size)), base_color, spec_color, f0, f90, sv, flags,
+               salb, mf._schlick_tables(), np.ascontiguousarray(np.broadcast_to(sc["coated"], (P,)), dtype=np.bool_),
+               np.empty((8, 8)), np.empty((4, _GLMU.size)), np.array([REFIT_RIDGE, REFIT_RIDGE_METAL]))
     out = dict(m=sv[:, 0], base_color=base_color, rough=sv[:, 1], eta=sv[:, 2], spec_color=spec_color, cw=sv[:, 3],
                coat_ior=sv[:, 4], gc=sv[:, 5], f90=f90, f0=f0, use_coat=sv[:, 6] > 0.5, spec_roughness=sv[:, 7],
-               spec_ior=sv[:, 8])
+               spec_ior=sv[:, 8], spec_weight=sv[:, 9])
     dropped = _Dropped()
     for j, name in enumerate(_MX_FLAGS):
         dropped.flag(name, flags[:, j])
@@ -1663,10 +1716,9 @@ def smits_to_openpbr(src, masks=False, lobes=None):
     """Fitted OpenPBR Surface parameters (N points) and the dropped features (``lobes``, a
     :class:`FitSource` ``src``: as :func:`smits_to_preview`)."""
     desc, sc, q, dropped = _mx_fit(src, "openpbr", lobes)
-    metal = q["m"] >= 0.5
     out = OpenPBRParams(
         base_weight=1.0, base_color=np.clip(q["base_color"], 0, 1), base_metalness=q["m"],
-        specular_weight=np.where(metal, np.clip(np.maximum(q["f90"].max(1), q["f0"].max(1)), 0, None), 1.0),
+        specular_weight=q["spec_weight"],
         specular_color=q["spec_color"], specular_roughness=np.clip(q["spec_roughness"], 0, 1),
         specular_ior=q["spec_ior"], transmission_weight=np.clip(sc["transmission"], 0, 1),
         transmission_color=np.clip(sc["transmission_color"], 0, 1), coat_weight=q["cw"],
@@ -2076,9 +2128,197 @@ def _relative_ior(s, c, cw):
     return s + (max(s / c, c / s) - s) * cw
 
 
+#: albedo refit of OpenPBR's colors (see _nb_mx_fit): ridge weight per unknown toward the closed
+#: form's values (relative to the mean squared albedo residual over the view cosines) for partly
+#: metallic points and for metals (heavier: with openpbr_to_smits' fixed-point steps an OpenPBR gold
+#: read into Smits and fitted back keeps its lit sphere within 1.7 %, the copper roughness sweep
+#: within 0.1 %; at 1.0 gold was 2.4 %, at 0.05 3.6 % without the steps), the specular IORs and
+#: weights a partly metallic point tries, and F82's (1/7)(6/7)⁶
+REFIT_RIDGE = 0.05
+REFIT_RIDGE_METAL = 1.5
+_REFIT_IORS = (1.3, 1.5, 1.8, 2.2, 3.0)
+_REFIT_WEIGHTS = (0.8, 1.0, 1.2)
+_KB82 = (1.0 / 7.0) * (6.0 / 7.0) ** 6
+
+
+@_nb.njit(**_NJF)
+def _schlick_nodes(ST, cells, rough, out):
+    """Rows 0–2 of ``out``: (E, E₅, E₆) of mf._schlick_tables on the GL view cosines (``cells``:
+    :func:`_mu_cells`) at roughness ``rough``."""
+    j, fj = mf._nb_lerp(rough, 0.0, 1.0, ST.shape[1])
+    for n in range(out.shape[1]):
+        i = int(cells[0, n])
+        fi = cells[1, n]
+        for k in range(3):
+            out[k, n] = ((1 - fi) * (1 - fj) * ST[i, j, k] + fi * (1 - fj) * ST[i + 1, j, k]
+                         + (1 - fi) * fj * ST[i, j + 1, k] + fi * fj * ST[i + 1, j + 1, k])
+
+
+@_nb.njit(**_NJF)
+def _solve_in_place(M, n):
+    """Solve the n×n system M[:n, :n]·x = M[:n, n] (Gaussian elimination, partial pivoting); x in
+    M[:n, n]."""
+    for c in range(n):
+        piv = c
+        for r in range(c + 1, n):
+            if abs(M[r, c]) > abs(M[piv, c]):
+                piv = r
+        if piv != c:
+            for k in range(n + 1):
+                M[c, k], M[piv, k] = M[piv, k], M[c, k]
+        d = M[c, c] if abs(M[c, c]) > 1e-300 else 1e-300
+        for r in range(c + 1, n):
+            f = M[r, c] / d
+            if f != 0.0:
+                for k in range(c, n + 1):
+                    M[r, k] -= f * M[c, k]
+    for c in range(n - 1, -1, -1):
+        acc = M[c, n]
+        for k in range(c + 1, n):
+            acc -= M[c, k] * M[k, n]
+        d = M[c, c] if abs(M[c, c]) > 1e-300 else 1e-300
+        M[c, n] = acc / d
+
+
+@_nb.njit(**_NJF)
+def _f82_moments(b, t, eavg):
+    """(z, fms) of one channel of OpenPBR's metal with F0 ``b`` and F82 tint ``t``: the tint's
+    coefficient z = F_s(1/7)(1 − t)/((1/7)(6/7)⁶) and the Kulla–Conty albedo share
+    F̄²·E/(1 − F̄(1 − E)) of the cosine-weighted mean F̄ = b + (1 − b)/21 − z/126."""
+    z = (b + (1 - b) * _TB82) * (1 - t) / _KB82
+    fa = min(max(b + (1 - b) / 21.0 - z / 126.0, 0.0), 1.0)
+    return z, fa * fa * eavg / max(1 - fa * (1 - eavg), 1e-9)
+
+
+@_nb.njit(**_NJF)
+def _refit_metal(a, q, sn, eavg, sw, b, t, M, ridge):
+    """A metal's (specular_weight, base_color, F82 tint) refitted to the source albedo ``a`` (GL
+    nodes × RGB): linear least squares in (sw·F0, sw·z, sw) with the albedo
+    sw·[F0(E − E₅) + E₅ − z·E₆ + fms(1 − E)] (``sn``: E, E₅, E₆ on the nodes; fms from the previous
+    iterate, three iterations), ridge toward the closed-form fit's values."""
+    nmu = a.shape[0]
+    x0 = np.empty(7)
+    for c in range(3):
+        z, fm = _f82_moments(b[c], t[c], eavg)
+        x0[c] = sw * b[c]
+        x0[3 + c] = sw * z
+    x0[6] = sw
+    fms = np.empty(3)
+    for _ in range(3):
+        for c in range(3):
+            z, fm = _f82_moments(b[c], t[c], eavg)
+            fms[c] = fm
+        for r in range(8):
+            for k in range(8):
+                M[r, k] = 0.0
+        row = np.zeros(7)
+        for c in range(3):
+            for n in range(nmu):
+                for k in range(7):
+                    row[k] = 0.0
+                row[c] = sn[0, n] - sn[1, n]
+                row[3 + c] = -sn[2, n]
+                row[6] = sn[1, n] + fms[c] * (1 - sn[0, n])
+                for r in range(7):
+                    if row[r] != 0.0:
+                        for k in range(7):
+                            M[r, k] += row[r] * row[k]
+                        M[r, 7] += row[r] * a[n, c]
+        lam = ridge * nmu
+        for r in range(7):
+            M[r, r] += lam
+            M[r, 7] += lam * x0[r]
+        _solve_in_place(M, 7)
+        sw = max(M[6, 7], 1e-4)
+        for c in range(3):
+            b[c] = min(max(M[c, 7] / sw, 0.0), 1.0)
+            fsb = b[c] + (1 - b[c]) * _TB82
+            t[c] = min(max(1 - max(M[3 + c, 7] / sw, 0.0) * _KB82 / max(fsb, 1e-9), 0.0), 1.0)
+    return sw
+
+
+@_nb.njit(**_NJF)
+def _refit_mixed(a, q, sn, Ed, ET, cells, rough, eavg, m, tw, eta, sw, b, s, ridge):
+    """A partly metallic point's (specular_ior, specular_weight, base_color, specular_color)
+    refitted to the source albedo ``a``: for each specular IOR and weight tried (the fit's own and
+    _REFIT_IORS × _REFIT_WEIGHTS) per channel the linear least squares in (base color b, specular
+    color s) of m·sw·[b(E − E₅) + E₅ − z·E₆ + fms(1 − E)] + (1 − m)[s·E_d + (1 − tw)·b·(1 − E_d)]
+    (E_d the dielectric albedo at the IOR sw modulates; z, fms of the F82 tint, which is s, from
+    the previous iterate, two iterations), GL-weighted, ridge toward the fit; the least residual
+    wins. Returns (residual, IOR, weight) and the colors in ``b``, ``s``."""
+    nmu = a.shape[0]
+    b0 = (b[0], b[1], b[2])
+    s0 = (s[0], s[1], s[2])
+    best = 1e300
+    be, bw = eta, sw
+    bb = (b[0], b[1], b[2])
+    bs = (s[0], s[1], s[2])
+    ni = len(_REFIT_IORS)
+    nw = len(_REFIT_WEIGHTS)
+    lam = ridge * nmu
+    for ie in range(ni + 1):
+        e = eta if ie == ni else _REFIT_IORS[ie]
+        for iw in range(nw + 1):
+            w = sw if iw == nw else _REFIT_WEIGHTS[iw]
+            if ie == ni and iw != nw:
+                continue
+            f0 = ((e - 1.0) / (e + 1.0)) ** 2
+            eta_eff = mf._nb_f0_to_ior(min(w * f0, 0.99999))
+            _diel_nodes(ET, cells, rough, eta_eff, Ed)
+            cb = [b0[0], b0[1], b0[2]]
+            cs = [s0[0], s0[1], s0[2]]
+            res = 0.0
+            for it in range(2):
+                res = 0.0
+                for c in range(3):
+                    z, fm = _f82_moments(cb[c], cs[c], eavg)
+                    a11 = 0.0
+                    a12 = 0.0
+                    a22 = 0.0
+                    r1 = 0.0
+                    r2 = 0.0
+                    for n in range(nmu):
+                        wn = q[1, n] * nmu
+                        pb = m * w * (sn[0, n] - sn[1, n]) + (1 - m) * (1 - tw) * (1 - Ed[n])
+                        ps = (1 - m) * Ed[n]
+                        rhs = a[n, c] - m * w * (sn[1, n] - z * sn[2, n] + fm * (1 - sn[0, n]))
+                        a11 += wn * pb * pb
+                        a12 += wn * pb * ps
+                        a22 += wn * ps * ps
+                        r1 += wn * pb * rhs
+                        r2 += wn * ps * rhs
+                    a11 += lam
+                    a22 += lam
+                    r1 += lam * b0[c]
+                    r2 += lam * s0[c]
+                    det = a11 * a22 - a12 * a12
+                    if abs(det) < 1e-300:
+                        det = 1e-300
+                    xb = min(max((r1 * a22 - r2 * a12) / det, 0.0), 1.0)
+                    xs = min(max((a11 * r2 - a12 * r1) / det, 0.0), 1.0)
+                    for n in range(nmu):
+                        wn = q[1, n] * nmu
+                        pred = (m * w * (xb * (sn[0, n] - sn[1, n]) + sn[1, n] - z * sn[2, n] + fm * (1 - sn[0, n]))
+                                + (1 - m) * (xs * Ed[n] + (1 - tw) * xb * (1 - Ed[n])))
+                        res += wn * (pred - a[n, c]) ** 2
+                    res += lam * ((xb - b0[c]) ** 2 + (xs - s0[c]) ** 2)
+                    cb[c] = xb
+                    cs[c] = xs
+            if res < best:
+                best = res
+                be, bw = e, w
+                bb = (cb[0], cb[1], cb[2])
+                bs = (cs[0], cs[1], cs[2])
+    for c in range(3):
+        b[c] = bb[c]
+        s[c] = bs[c]
+    return best, be, bw
+
+
 @_nb.njit(**_NJF)
 def _nb_mx_fit(fb, ET, q, R, A, ii, L, model, Hp, Hq, Hc, He, Hi, Hf, order, Dp, Dq, metal_hint, metallic,
-               transmission, single, mus, out_base, out_spec, out_f0, out_f90, out_s, flags):
+               transmission, single, mus, out_base, out_spec, out_f0, out_f90, out_s, flags, salb, ST, coated, lsq,
+               nodes, ridges):
     """OpenPBR (``model`` 0) / Standard Surface (1) per point. ``single``, ``mus``: scratch
     (:func:`_hl_scratch`, (6, GL nodes)); out_s columns: metalness, roughness, η, coat
     weight, coat IOR, coat roughness, coat used, OpenPBR specular roughness and IOR (the inverses
@@ -2089,6 +2329,7 @@ def _nb_mx_fit(fb, ET, q, R, A, ii, L, model, Hp, Hq, Hc, He, Hi, Hf, order, Dp,
     Hi, Hf, single = _unmanaged(Hi), _unmanaged(Hf), _unmanaged(single)
     Dp, Dq, metal_hint, metallic = _unmanaged(Dp), _unmanaged(Dq), _unmanaged(metal_hint), _unmanaged(metallic)
     out_base, out_spec = _unmanaged(out_base), _unmanaged(out_spec)
+    salb, ST, coated, lsq, nodes = _unmanaged(salb), _unmanaged(ST), _unmanaged(coated), _unmanaged(lsq), _unmanaged(nodes)
     out_f0, out_f90 = _unmanaged(out_f0), _unmanaged(out_f90)
     nmu = q.shape[1]
     Ec, E, coat_t, tmu = _unmanaged(mus[0]), _unmanaged(mus[1]), _unmanaged(mus[2]), _unmanaged(mus[3])
@@ -2233,6 +2474,31 @@ def _nb_mx_fit(fb, ET, q, R, A, ii, L, model, Hp, Hq, Hc, He, Hi, Hf, order, Dp,
                 s_ior = low
         out_s[p, 7] = s_rough
         out_s[p, 8] = s_ior if model == 0 else eta_d
+        sw_out = 1.0
+        if model == 0 and metal:
+            sw_out = max(max(_max3(f90), _max3(f0)), 0.0)
+        if model == 0 and m > 1e-9 and cw == 0.0 and (m >= 1 - 1e-9 or not coated[p]):
+            # the albedo refit (module docstring): OpenPBR's colors refitted to the source's albedo over
+            # the view cosines (the closed form above matches the highlight's energy as a whole; the
+            # albedo figure weighs each view cosine, grazing ones included)
+            a_p = salb[p]
+            _schlick_nodes(ST, cells, rough, nodes)
+            eavg = mf._nb_ggx_albedo_avg(R, A, rough)
+            bcol = np.empty(3)
+            scol = np.empty(3)
+            for c in range(3):
+                bcol[c] = out_base[p, c]
+                scol[c] = out_spec[p, c]
+            if m >= 1 - 1e-9:
+                sw_out = _refit_metal(a_p, q, nodes, eavg, max(sw_out, 1e-4), bcol, scol, lsq, ridges[1])
+            else:
+                _, e_new, sw_out = _refit_mixed(a_p, q, nodes, _unmanaged(nodes[3]), ET, cells, rough, eavg, m,
+                                                min(max(transmission[p], 0.0), 0.999), s_ior, sw_out, bcol, scol,
+                                                ridges[0])
+                out_s[p, 8] = e_new
+            _put3(out_base, p, (bcol[0], bcol[1], bcol[2]))
+            _put3(out_spec, p, (scol[0], scol[1], scol[2]))
+        out_s[p, 9] = sw_out
 
 
 @_nb.njit(**_NJF)
@@ -2843,11 +3109,65 @@ def _mx_to_smits(q, family, tmu_fn, coat, dropped, emission, opacity, transmissi
     return stack, sorted(dropped)
 
 
+#: fixed-point steps of openpbr_to_smits against the forward fit's albedo refit
+INVERSE_STEPS = 3
+
+
 def openpbr_to_smits(params):
     """A one-layer Smits Stack (N points) for OpenPBR ``params`` (inverse of :func:`smits_to_openpbr`
-    for the parameters that function produces), and the dropped features."""
+    for the parameters that function produces), and the dropped features.
+
+    The closed-form inverse (:func:`_openpbr_to_smits_closed`) undoes the forward fit's closed
+    form; the forward fit then refits uncoated metallic points' colors to the Smits albedo
+    (:func:`_nb_mx_fit`), which that inverse does not undo. So where the refit applies, the inverse
+    takes ``INVERSE_STEPS`` fixed-point steps: the OpenPBR inputs given to the closed form are
+    moved by what the forward fit of the current Smits result misses (base color, specular color,
+    weight and IOR, within their ranges), so that the forward fit gives the OpenPBR parameters back."""
     if not isinstance(params, OpenPBRParams):
         raise SmitsError(f"params: expected OpenPBRParams, got {type(params).__name__}")
+    from .openpbr import _derived
+
+    st, dropped = _openpbr_to_smits_closed(params)
+    qd, P = _derived(params)
+    refit = (qd["base_metalness"] > 1e-9) & (qd["coat_weight"] <= 0)
+    if not np.any(refit) or INVERSE_STEPS <= 0:
+        return st, dropped
+    import dataclasses
+
+    names = ("base_color", "specular_color", "specular_weight", "specular_ior")
+    want = {k: np.array(qd[k], dtype=np.float64) for k in names}
+    lo = dict(base_color=0.0, specular_color=0.0, specular_weight=0.0, specular_ior=1.0001)
+    hi = dict(base_color=1.0, specular_color=1.0, specular_weight=None, specular_ior=None)
+
+    def forward(cur):
+        kw = {f.name: getattr(params, f.name) for f in dataclasses.fields(params) if f.init}
+        kw.update(cur)
+        s_, _ = _openpbr_to_smits_closed(OpenPBRParams(**kw))
+        back, _ = smits_to_openpbr(s_)
+        got = {k: np.broadcast_to(np.asarray(getattr(back, k), dtype=np.float64), want[k].shape) for k in names}
+        miss = sum(np.abs(want[k] - got[k]).reshape(P, -1).max(1) for k in names)
+        return s_, got, miss
+
+    # per point, a step is kept only where it brings the forward fit nearer the given parameters
+    best = {k: v.copy() for k, v in want.items()}
+    _, got, miss = forward(best)
+    for _ in range(INVERSE_STEPS):
+        trial = {k: np.clip(best[k] + (want[k] - got[k]), lo[k], hi[k]) for k in names}
+        _, got_t, miss_t = forward(trial)
+        keep = refit & (miss_t < miss)
+        for k in names:
+            sel = keep[:, None] if best[k].ndim == 2 else keep
+            best[k] = np.where(sel, trial[k], best[k])
+            got[k] = np.where(sel, got_t[k], got[k])
+        miss = np.where(keep, miss_t, miss)
+    kw = {f.name: getattr(params, f.name) for f in dataclasses.fields(params) if f.init}
+    kw.update(best)
+    st, _ = _openpbr_to_smits_closed(OpenPBRParams(**kw))
+    return st, dropped
+
+
+def _openpbr_to_smits_closed(params):
+    """The closed-form inverse of :func:`smits_to_openpbr` (without its albedo refit)."""
     from .openpbr import _derived
 
     qd, P = _derived(params)

@@ -350,6 +350,29 @@ def _tables():
 
 
 @lru_cache(maxsize=1)
+def _schlick_tables():
+    """(E, E₅, E₆) over (μ, r) on the axes of :func:`_tables`: the single-scattering GGX albedo
+    moments ∫G·w, ∫(1 − h·wo)⁵·G·w and ∫(h·wo)(1 − h·wo)⁶·G·w of the same VNDF quadrature, so that
+    a Schlick / F82-tint Fresnel F0·(1 − u⁵) + u⁵ − b·c·u⁶ (u = 1 − c, c = h·wo) has directional
+    albedo F0·(E − E₅) + E₅ − b·E₆ (OpenPBR's metal, before the clamp to [0, 1])."""
+    mu = np.maximum(_MU, 1e-3)
+    M, Rr = np.meshgrid(mu, _R, indexing="ij")
+    M, Rr = M.ravel(), Rr.ravel()
+    wo = np.stack([np.sqrt(1.0 - M * M), np.zeros_like(M), M], -1)
+    alpha = alpha_from_roughness(Rr)
+    h, dq = vndf_grid(wo, alpha, 32)
+    _, W = _u1_rows(32)
+    wq = np.repeat(W * 32, 32)
+    coh = np.maximum(np.sum(wo[:, None, :] * h, -1), 0.0)
+    wi = 2.0 * coh[..., None] * h - wo[:, None, :]
+    g = np.where(wi[..., 2] > 0, smith_G2(M[:, None], wi[..., 2], alpha[:, None]) / smith_G1(M[:, None], alpha[:, None]), 0.0)
+    u = 1.0 - coh
+    gw = g * wq
+    out = np.stack([np.mean(gw, axis=1), np.mean(u ** 5 * gw, axis=1), np.mean(coh * u ** 6 * gw, axis=1)], -1)
+    return np.ascontiguousarray(out.reshape(_MU.size, _R.size, 3))
+
+
+@lru_cache(maxsize=1)
 def _avg_table():
     """A_j = 2∫E(μ, r_j)μ dμ (32-point Gauss–Legendre in μ) per roughness node: E is bilinear in
     (μ, r) on the table, so the average is exactly linear in r between nodes."""

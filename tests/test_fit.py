@@ -697,3 +697,53 @@ def _make_reference(path=_REFERENCE):  # pragma: no cover - run by hand for an i
 
 if __name__ == "__main__":  # pragma: no cover
     _make_reference()
+
+
+def test_smits_albedo_on_the_fit_nodes_matches_the_evaluated_albedo():
+    """The source albedo the OpenPBR refit fits (``_smits_albedo_nodes``: diffuse in closed form,
+    highlights from the model's A / B tables) agrees with the albedo of the evaluated BSDF on the
+    batch grid, interpolated to the same view cosines, for one- and two-layer stacks."""
+    rng = np.random.default_rng(11)
+    G = F._batch_grid(False)
+    node_mu = np.zeros(G.n_nodes)
+    node_mu[G.k] = G.mo
+    for _ in range(6):
+        kw = dict(color=rng.uniform(0.05, 0.95, 3), roughness=float(rng.uniform(0.05, 0.9)),
+                  metallic=float(rng.choice([0.0, 1.0, rng.random()])))
+        layers = [Layer(SmitsParams(**kw))]
+        if rng.random() < 0.5:
+            layers.append(Layer(SmitsParams(color=(1, 1, 1), roughness=0.1, transmission=1.0), presence=0.7,
+                                mode="coat"))
+        st = Stack(layers)
+        a = F._smits_albedo_nodes(F.prepare(st).desc)[0]          # (16 GL nodes, 3)
+        ab = (F.BatchValues(st).half[0].T @ G.Q).T                 # (8 batch nodes, 3)
+        at = np.stack([np.interp(node_mu, F._GLMU, a[:, c]) for c in range(3)], 1)
+        inner = node_mu > 0.05   # the batch grid's own grazing node is its least accurate
+        assert np.abs(at - ab)[inner].max() < 0.03, (kw, at, ab)
+
+
+def test_openpbr_albedo_refit_lowers_the_albedo_error_of_metals():
+    """Uncoated metals and partly metallic materials: the refitted OpenPBR colors have a lower
+    directional-albedo error than with the ridges made huge (metals: the closed form; partly
+    metallic points then only choose among the IORs and weights) on every material, lower by 5 % in
+    the median, and no worse BSDF L1 in the median."""
+    rng = np.random.default_rng(5)
+    mats = []
+    for k in range(10):
+        m = 1.0 if k < 5 else float(rng.uniform(0.15, 0.85))
+        mats.append(Stack([Layer(SmitsParams(color=rng.uniform(0.05, 0.95, 3), roughness=float(rng.uniform(0.05, 0.8)),
+                                             metallic=m))]))
+    saved = (F.REFIT_RIDGE, F.REFIT_RIDGE_METAL)
+    try:
+        F.REFIT_RIDGE = F.REFIT_RIDGE_METAL = 1e12
+        closed = [F.conversion_errors_batch(s, F.smits_to_openpbr(s)[0], render=False) for s in mats]
+    finally:
+        F.REFIT_RIDGE, F.REFIT_RIDGE_METAL = saved
+    refit = [F.conversion_errors_batch(s, F.smits_to_openpbr(s)[0], render=False) for s in mats]
+    a0 = np.array([e["albedo_rmse"][0] for e in closed])
+    a1 = np.array([e["albedo_rmse"][0] for e in refit])
+    l0 = np.array([e["bsdf_rel_l1"][0] for e in closed])
+    l1 = np.array([e["bsdf_rel_l1"][0] for e in refit])
+    assert np.all(a1 < a0 + 1e-6), (a0, a1)
+    assert np.median(a1 / a0) < 0.95, (a0, a1)
+    assert np.median(l1) <= np.median(l0) * 1.02, (l0, l1)
