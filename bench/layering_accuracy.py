@@ -73,11 +73,22 @@ def main(argv=None):
                  "normal of the layer it came from\"). Physically the coat bends the tilted reflection further "
                  "(Snell): a 15° bump under lacquer moves the peak by about 20° more than the collapse says. These rows "
                  "show large peak errors and L1 near 1 by design.\n"
-                 "- **Multiple bounces between highlights and a coat** are dropped (DESIGN §4); diffuse-to-coat "
-                 "inter-reflection is summed in closed form (the coat's totally reflected share times the diffuse "
-                 "albedo), which is what brings lacquer over paint within a few percent.\n"
+                 "- **Multiple bounces between highlights and a coat** are dropped (DESIGN §4). Diffuse light "
+                 "reaching a coat's underside (off a diffuse beneath, or down through the coat's transmitted "
+                 "diffuse) bounces in closed form, × 1 / (1 − A·R): R is what the underside sends back (its Fresnel "
+                 "reflection plus the total internal reflection outside the critical cone), A the whole reflected "
+                 "albedo beneath (diffuse and highlights). This is what brings lacquer over white paint from −18% "
+                 "to −3% and a rough lacquer over it from −20% to +3%.\n"
+                 "- **The through-coat diffuse** takes the coat's Fresnel falloff toward grazing (the Fresnel-shaped "
+                 "diffuse) for the share of the coat's transmission that falls off, flat for the rest; on the "
+                 "brightest bases (a white diffuse under a coat of roughness 0.25, 75°) the collapse reflects up "
+                 "to 0.33% more than it receives (tests/test_layering.py bounds it by 0.4%).\n"
+                 "- **Merges** pick the two lobes of a type closest in cone angle plus the angle between their "
+                 "mirror directions, so a bumped metal's reflection merges with its own through-coat reflection "
+                 "rather than with the coat's (amber lacquer at 0.7 presence over bumped steel, 75°: −13.4% → "
+                 "+7%); an `over` keeps every lobe of both layers and only merges past the slots.\n"
                  "- **Grazing views through coats** are where the view-independent folding is weakest "
-                 "(energy errors up to ~13% at 75°).\n")
+                 "(energy errors up to ~10% at 75°).\n")
     os.replace(args.out + ".tmp", args.out)
 
 

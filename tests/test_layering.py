@@ -116,6 +116,27 @@ def test_furnace_random_stacks_of_up_to_eight_layers(seed):
         assert np.all(refl + trans <= 1.0 + 1e-3), ("back", deg, refl + trans)
 
 
+@pytest.mark.parametrize("base", ["white mirror", "white diffuse"])
+def test_furnace_white_under_coats_at_grazing_views(base):
+    """The brightest bases under clear coats of every roughness, whole or half present: the
+    coat's grazing reflection and what passes through it must not add up past 1 by more than
+    4e-3 (a rough coat over a white mirror reached 1.09 at 85° when the through-coat diffuse
+    ignored the coat's Fresnel; what is left, ≤ 1.0033 on a white diffuse under a coat of
+    roughness 0.25 at 75°, is the view-independent folding of the through-coat diffuse,
+    documented in docs/layering-accuracy.md). Random stacks keep 1e-3 (test above)."""
+    below = (us.SmitsParams(color=(1, 1, 1), roughness=0.05, metallic=1.0) if base == "white mirror"
+             else us.SmitsParams(color=(1, 1, 1), roughness=1.0))
+    for roughness in (0.0, 0.25, 0.5, 1.0):
+        for presence in (1.0, 0.5):
+            coat = us.SmitsParams(color=(1, 1, 1), roughness=roughness, transmission=1.0)
+            lobes = Stack([Layer(below), Layer(coat, mode="coat", presence=presence)]).collapse(dtype=np.float64)
+            for deg in (0.0, 45.0, 75.0, 85.0, 87.0):
+                th = math.radians(deg)
+                wo = np.array([math.sin(th), 0.0, math.cos(th)])
+                refl, trans = total_albedo(lobes, wo, n_a=120, n_b=120)
+                assert np.all(refl + trans <= 1.0 + 4e-3), (roughness, presence, deg, refl + trans)
+
+
 def test_merge_keeps_total_energy():
     a = us.lobes_from_params(COPPER, dtype=np.float64).lobes[L.REFLECTION[0]]
     b = us.lobes_from_params(PAINT.replace(roughness=0.2), dtype=np.float64).lobes[L.REFLECTION[0]]
@@ -182,14 +203,18 @@ def test_bad_layers_raise():
 from usdsmits.model.reference import compare  # noqa: E402
 from usdsmits.model.stacks import ACCURACY_STACKS  # noqa: E402
 
-# Documented in docs/layering-accuracy.md: energy within 15% at these views; peaks
+# Documented in docs/layering-accuracy.md: energy within 10% at these views; peaks
 # within 1.5° and binned L1 below 0.4 except where a bumped lobe sits under a
 # refracting coat (the collapse keeps the lobe's own normal, DESIGN §4); peaks are
 # only defined for stacks with a sharp reflection lobe.
-ENERGY_TOLERANCE = 0.15
+ENERGY_TOLERANCE = 0.10
 PEAK_TOLERANCE_DEG = 1.5
 L1_TOLERANCE = 0.4
 BUMPED_UNDER_COAT = {"matte spray (0.5) over lacquered bumped copper", "amber lacquer (0.7) over bumped steel"}
+# A bright white diffuse under a clear coat outweighs the coat's narrow reflection inside the
+# peak search's 5° window at the pole (where 32 equal-area bins meet): both the reference's and
+# the analytic peak land a few degrees off the normal. These stacks measure energy.
+PEAK_UNDEFINED = {"lacquer over white paint", "rough lacquer over white paint"}
 
 
 @pytest.mark.parametrize("name", sorted(ACCURACY_STACKS))
@@ -202,7 +227,7 @@ def test_collapse_agrees_with_random_walk_reference(name):
         assert abs(r["energy_error"]) <= ENERGY_TOLERANCE, (deg, r["energy_error"])
         sharp = any(k in stack.collapse().lobes for k in L.REFLECTION)  # broad-only stacks have no defined peak
         if name not in BUMPED_UNDER_COAT:
-            if sharp:
+            if sharp and name not in PEAK_UNDEFINED:
                 assert r["peak_error_deg"] <= PEAK_TOLERANCE_DEG, (deg, r["peak_error_deg"])
             assert r["l1"] <= L1_TOLERANCE, (deg, r["l1"])
 

@@ -19,14 +19,17 @@ stored once, arrays given to several layers once) and calls
    :func:`~usdsmits.model.lobes.layer_point` (computed once per call for a layer
    whose parameters do not vary, then given the point's frame); the back face has
    the same lobes with η inverted;
-2. ``over``: α·L + (1 − α)·below, slot by slot within a category (:func:`_over`);
+2. ``over``: α·L and (1 − α)·below, every lobe of both kept (:func:`_over`);
    ``coat``: the paths of :func:`_coat` through the interaction table, then back to
    capacity; then blended by presence. A layer whose presence is 0 at a point is
    skipped there (the result is what is below, exactly) and one whose presence is 1
    replaces what is below;
 3. :func:`_to_capacity`: each category sorted sharpest first and, while over
-   capacity, the two lobes closest in cone angle merged (energy-weighted, total
-   energy kept). Lobes with no color at the point take no slot.
+   capacity, the two closest lobes merged (energy-weighted, total energy kept):
+   closest in cone angle plus the angle between their mirror directions, so lobes of
+   one normal merge by cone angle (DESIGN §4) and a lobe keeps its own normal where a
+   lobe of its frame is there to merge with. Lobes with no color at the point take
+   no slot.
 
 Lobes are records of a flat work array (colors, exponents, η, Fresnel exponent,
 frame, cached cone angles); lists hold record addresses, so sorting and passing
@@ -187,6 +190,7 @@ _A_ZETA_A = LB.anisotropic_table().zeta_a
 _A_ZETA_L = LB.anisotropic_table().zeta_l
 _A_ZETA_STEP = LB.anisotropic_table().zeta_step
 _TWO_LN10 = 2.0 * math.log(10.0)
+
 _EMPTY_COORD = (math.log(LB.P_EMPTY) - _LOG_P_MIN) / _LOG_P_STEP
 _inline = dict(cache=True, nogil=True, error_model="numpy", inline="always")  # tiny helpers only
 
@@ -405,6 +409,16 @@ def _cone(W, a):
     return c
 
 
+@numba.njit(**_inline)
+def _mirror_gap(W, a, b):
+    """Degrees between the mirror directions of two lobes' normals (twice the angle between
+    the normals): 0 for lobes of one frame, so those merge by cone angle alone."""
+    d = W[a + R_N] * W[b + R_N] + W[a + R_N + 1] * W[b + R_N + 1] + W[a + R_N + 2] * W[b + R_N + 2]
+    if d >= 1.0:
+        return 0.0
+    return 2.0 * math.degrees(math.acos(max(d, -1.0)))
+
+
 @numba.njit(**_jit)
 def _reposition(W, LA, b, cat, n, j):
     """Move lobe j of an otherwise sorted list of n to its place (a stable sort's result)."""
@@ -422,7 +436,10 @@ def _reposition(W, LA, b, cat, n, j):
 @numba.njit(**_jit)
 def _to_capacity(W, LA, C, st, b):
     """Sort each category sharpest first; while it holds more lobes than its capacity, merge
-    the two closest in cone angle (energy-weighted, total energy kept)."""
+    the two closest (energy-weighted, total energy kept): closest in cone angle plus the angle
+    between their mirror directions, so lobes of one normal merge by cone angle as DESIGN §4
+    says, and a lobe does not borrow the normal of another layer's lobe when one of its own
+    frame is there to merge with (a bumped metal half under a lacquer)."""
     for cat in range(N_CATS):
         n = C[b * N_CATS + cat]
         if n <= 1:
@@ -463,17 +480,20 @@ def _to_capacity(W, LA, C, st, b):
         for j in range(1, n):
             _reposition(W, LA, b, cat, j + 1, j)
         while n > 2:
-            best = 0
-            gap = _cone(W, LA[_at(b, cat, 1)]) - _cone(W, LA[_at(b, cat, 0)])
-            for j in range(1, n - 1):
-                g = _cone(W, LA[_at(b, cat, j + 1)]) - _cone(W, LA[_at(b, cat, j)])
-                if g < gap:
-                    gap = g
-                    best = j
+            best, other = 0, 1
+            gap = np.inf
+            for i in range(n - 1):
+                ai = LA[_at(b, cat, i)]
+                for j in range(i + 1, n):
+                    aj = LA[_at(b, cat, j)]
+                    g = abs(_cone(W, aj) - _cone(W, ai)) + _mirror_gap(W, ai, aj)
+                    if g < gap:
+                        gap = g
+                        best, other = i, j
             o = _alloc(st)
-            _combine(cat, W, LA[_at(b, cat, best)], 1.0, LA[_at(b, cat, best + 1)], 1.0, o)
+            _combine(cat, W, LA[_at(b, cat, best)], 1.0, LA[_at(b, cat, other)], 1.0, o)
             LA[_at(b, cat, best)] = o
-            for j in range(best + 1, n - 1):
+            for j in range(other, n - 1):
                 LA[_at(b, cat, j)] = LA[_at(b, cat, j + 1)]
             n -= 1
             _reposition(W, LA, b, cat, n, best)
@@ -482,24 +502,19 @@ def _to_capacity(W, LA, C, st, b):
 
 @numba.njit(**_jit)
 def _over(W, LA, C, st, top, below, alpha, out):
-    """α·top + (1 − α)·below, slot by slot within a category (black results dropped)."""
+    """α·top and (1 − α)·below, every lobe of both within a category (black results dropped);
+    ``_to_capacity`` then merges the closest where there are more than the slots."""
     for cat in range(N_CATS):
-        na = C[top * N_CATS + cat]
-        nb = C[below * N_CATS + cat]
         m = 0
-        for j in range(max(na, nb)):
-            o = _alloc(st)
-            if j < na and j < nb:
-                _combine(cat, W, LA[_at(top, cat, j)], alpha, LA[_at(below, cat, j)], 1.0 - alpha, o)
-            elif j < na:
-                _scaled(W, LA[_at(top, cat, j)], alpha, o)
-            else:
-                _scaled(W, LA[_at(below, cat, j)], 1.0 - alpha, o)
-            if _alive(W, o):
-                LA[_at(out, cat, m)] = o
-                m += 1
-            else:
-                _free_last(st, o)
+        for src, w in ((top, alpha), (below, 1.0 - alpha)):
+            for j in range(C[src * N_CATS + cat]):
+                o = _alloc(st)
+                _scaled(W, LA[_at(src, cat, j)], w, o)
+                if _alive(W, o):
+                    LA[_at(out, cat, m)] = o
+                    m += 1
+                else:
+                    _free_last(st, o)
         C[out * N_CATS + cat] = m
 
 
@@ -523,6 +538,22 @@ def _operands(W, LA, C, lst, c0, c1, X, XI, base):
     return k - base
 
 
+@numba.njit(**_inline)
+def _shaped_share(W, a, cat, q):
+    """Share of a transmitted lobe's average color that falls off toward grazing: its Schlick
+    pair C∥ + (C⊥ − C∥)·(1 − (1 − μ)⁵) averages C∥ + (20/21)·(C⊥ − C∥), of which the second
+    term falls off. A transmitted diffuse does not."""
+    if cat == CAT_TD:
+        return 0.0
+    cp = W[a + R_CPERP + q]
+    cq = W[a + R_CPAR + q]
+    shaped = (cp - cq) * (20.0 / 21.0)
+    total = cq + shaped
+    if total <= 0.0:
+        return 0.0
+    return min(max(shaped / total, 0.0), 1.0)
+
+
 @numba.njit(**_jit)
 def _coat(W, LA, C, st, top, up, bottom, bottom_t, out, trapped, X, XI):
     """top.reflected + T↑ ⊗ bottom.reflected ⊗ T↓, and top.T ⊗ bottom_t.T (DESIGN §4), into
@@ -532,9 +563,12 @@ def _coat(W, LA, C, st, top, up, bottom, bottom_t, out, trapped, X, XI):
     beneath (b) and back up (u) gives a reflected lobe; through the coat (d) and the
     transmission beneath (b) a transmitted one. The result's type is the smallest sharpness
     class of its lobes, its frame b's. Diffuse results: colors multiply by the others' average
-    colors; through smooth interfaces both ways the coat's Fresnel shapes the diffuse, and the
-    diffuse light from below that the coat's total internal reflection (``trapped``) sends back
-    bounces in closed form, × 1 / (1 − A·R). Highlight results: colors multiply per ⊥ and ∥,
+    colors, and the coat's Fresnel shapes them (in and out through its top, whether its
+    transmission is diffuse or a highlight); diffuse light reaching the coat's underside (off a
+    diffuse beneath, or down through the coat's transmitted diffuse) bounces in closed form,
+    × 1 / (1 − A·R), with R what the underside sends back (``trapped``: its Fresnel reflection
+    and the total internal reflection outside the critical cone) and A the whole reflected
+    albedo beneath (diffuse and highlights). Highlight results: colors multiply per ⊥ and ∥,
     sin²(c/2) adds per pass (the lobe below magnified by η² through a refracting coat), capped
     at sin²(60°).
     """
@@ -562,12 +596,30 @@ def _coat(W, LA, C, st, top, up, bottom, bottom_t, out, trapped, X, XI):
             for q in range(3):
                 cp = W[a + R_CPERP + q]
                 trapped[q] += (cp + (W[a + R_CPAR + q] - cp) / 21.0) * (1.0 - e * e)
+    # plus what the coat's underside reflects by Fresnel (inside and outside the cone)
+    for cat in (CAT_S, CAT_R):
+        for j in range(C[up * N_CATS + cat]):
+            a = LA[_at(up, cat, j)]
+            for q in range(3):
+                trapped[q] += _avg(cat, W, a, q)
     nd = _operands(W, LA, C, top, CAT_TD, N_CATS, X, XI, 0)
     if nd == 0:
         return
     nu = _operands(W, LA, C, up, CAT_TD, N_CATS, X, XI, 8)
     nb = _operands(W, LA, C, bottom, 0, CAT_TD, X, XI, 16)
     nt = _operands(W, LA, C, bottom_t, CAT_TD, N_CATS, X, XI, 24)
+    # light the coat sends back down meets everything below (diffuse and highlights alike):
+    # the closed-form bounces use the whole reflected albedo beneath
+    # (what the underside returns and what it lets out are at most all of it)
+    for q in range(3):
+        below = 0.0
+        for kb in range(16, 16 + nb):
+            below += X[kb, q]
+        out_share = 0.0
+        for ku in range(8, 8 + nu):
+            out_share += X[ku, q]
+        back = min(trapped[q], 1.0 - out_share)
+        trapped[q] = min(max(below * back, 0.0), 0.999)
     for kd in range(nd):
         d, dc = XI[kd, 0], XI[kd, 1]
         magnify = 1.0
@@ -582,20 +634,23 @@ def _coat(W, LA, C, st, top, up, bottom, bottom_t, out, trapped, X, XI):
                 cat = CAT_D + cls
                 o = _alloc(st)
                 if cls == 0:
-                    through = dc >= CAT_TS and uc >= CAT_TS
+                    # diffuse light reaching the coat's underside bounces (closed form)
+                    bounces = bc == CAT_D or dc == CAT_TD
                     for q in range(3):
                         scale = X[kd, q] * X[ku, q]
+                        if bounces:
+                            scale = scale / (1.0 - trapped[q])
                         energy = scale * X[kb, q]
-                        if through:
-                            if bc == CAT_D:
-                                energy = energy / (1.0 - min(max(X[kb, q] * trapped[q], 0.0), 0.999))
-                            cp, cq = energy / _DIFFUSE_AVG2, 0.0
-                        elif bc == CAT_D:
-                            cp, cq = W[b + R_CPERP + q] * scale, W[b + R_CPAR + q] * scale
-                        else:
-                            cp, cq = 0.0, energy
-                        W[o + R_CPERP + q] = cp
-                        W[o + R_CPAR + q] = cq
+                        # in and out through the coat's top: what falls off toward grazing
+                        # (where the coat's reflection grows) takes the Fresnel-shaped diffuse,
+                        # the rest the flat one. Off a diffuse beneath, a path and its reverse
+                        # are one diffuse exchange: half the falloff of each pass; off a
+                        # highlight, the falloff of either pass shapes it
+                        sd = _shaped_share(W, d, dc, q)
+                        su = _shaped_share(W, u, uc, q)
+                        flat = 1.0 - (0.5 * (sd + su) if bc == CAT_D else max(sd, su))
+                        W[o + R_CPERP + q] = energy * (1.0 - flat) / _DIFFUSE_AVG2
+                        W[o + R_CPAR + q] = energy * flat
                     W[o + R_PT] = 0.0
                     W[o + R_PB] = 0.0
                     W[o + R_ETA] = 1.0

@@ -36,6 +36,9 @@ ACCURACY_STACKS = {
     "two coats over gold": Stack([Layer(_GOLD), Layer(_LACQUER, mode="coat"), Layer(_BLUE_LACQUER, mode="coat")]),
     "rough coat over smooth gold": Stack([Layer(_GOLD), Layer(_AMBER, mode="coat")]),
     "tinted coat over white paint": Stack([Layer(_WHITE_PAINT), Layer(_BLUE_LACQUER, mode="coat")]),
+    "lacquer over white paint": Stack([Layer(_WHITE_PAINT), Layer(_LACQUER.replace(roughness=0.05), mode="coat")]),
+    "rough lacquer over white paint": Stack([Layer(_WHITE_PAINT),
+                                             Layer(_LACQUER.replace(roughness=0.5), mode="coat")]),
     "matte spray (0.5) over lacquered bumped copper": Stack([
         Layer(_COPPER, normal=_BUMP), Layer(_LACQUER, mode="coat"), Layer(_MATTE, mode="coat", presence=0.5)]),
     "leaf with veins (0.4)": Stack([Layer(_LEAF), Layer(_VEIN, presence=0.4)]),
