@@ -14,3 +14,17 @@ def median_time(fn, repeat):
         fn()
         times.append(time.perf_counter() - t0)
     return float(np.median(times))
+
+
+def interleaved_median_times(fns, repeat):
+    """Median seconds of each of ``fns`` over ``repeat`` rounds that call every one in turn
+    (after one warm-up call each), so a slow moment of a noisy machine falls on all of them."""
+    for fn in fns:
+        fn()
+    times = [[] for _ in fns]
+    for _ in range(repeat):
+        for k, fn in enumerate(fns):
+            t0 = time.perf_counter()
+            fn()
+            times[k].append(time.perf_counter() - t0)
+    return [float(np.median(t)) for t in times]

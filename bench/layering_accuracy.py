@@ -86,7 +86,7 @@ def main(argv=None):
                  "- **Merges** pick the two lobes of a type closest in cone angle plus the angle between their "
                  "mirror directions, so a bumped metal's reflection merges with its own through-coat reflection "
                  "rather than with the coat's (amber lacquer at 0.7 presence over bumped steel, 75°: −13.4% → "
-                 "+7%); an `over` keeps every lobe of both layers and only merges past the slots.\n"
+                 "+7%, peak error 6° → 1°); an `over` blends each lobe with the closest of the other layer's, not the one in the same slot position.\n"
                  "- **Grazing views through coats** are where the view-independent folding is weakest "
                  "(energy errors up to ~10% at 75°).\n")
     os.replace(args.out + ".tmp", args.out)

@@ -17,7 +17,7 @@ Prints JSON lines:
 
 Collapse times are medians of the calling thread's CPU time (``time.thread_time``: the
 per-thread cost, which other processes on a busy machine do not inflate); eval times are wall
-medians.
+medians of interleaved rounds (1-layer, 8-layer, 1-layer, …).
 
 Run: ``python bench/layering_cost.py [--n 1000000] [--points 20000]``.
 """
@@ -37,7 +37,7 @@ sys.path.insert(0, ROOT)
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import usdsmits as us  # noqa: E402
-from _timing import median_time  # noqa: E402
+from _timing import interleaved_median_times  # noqa: E402
 from usdsmits import Layer, Stack  # noqa: E402
 
 
@@ -134,10 +134,11 @@ def main(argv=None):
     wi = rng.normal(size=(args.n, 3)).astype(np.float32)
     wi /= np.linalg.norm(wi, axis=1, keepdims=True)
     wi[:, 2] = np.abs(wi[:, 2])
-    times = {}
-    for n_layers in (1, 8):
-        lobes = stack_of(n_layers).collapse()
-        times[n_layers] = median_time(lambda: us.eval_bsdf(lobes, wo, wi), args.repeat)
+    collapsed = {n_layers: stack_of(n_layers).collapse() for n_layers in (1, 8)}
+    # interleaved rounds (1, 8, 1, 8, …): the two medians see the same moments of the machine
+    times = dict(zip(collapsed, interleaved_median_times(
+        [lambda lobes=lobes: us.eval_bsdf(lobes, wo, wi) for lobes in collapsed.values()], 5 * args.repeat)))
+    for n_layers, lobes in collapsed.items():
         print(json.dumps({"figure": "eval_collapsed", "layers": n_layers, "lobes": len(lobes.lobes), "n": args.n,
                           "seconds": times[n_layers], "mevals_per_s": args.n / times[n_layers] / 1e6}), flush=True)
     print(json.dumps({"figure": "eval_ratio_8_to_1_layers", "ratio": times[8] / times[1]}), flush=True)

@@ -91,6 +91,24 @@ def test_lacquer_coat_over_bumped_copper():
     assert tinted_share[0] > tinted_share[2] * 1.3  # copper-colored light from beneath
 
 
+def test_partial_lacquer_over_bumped_copper_keeps_each_normal():
+    """A lacquer covering 0.7 of a bumped copper: three sharp reflections for two slots (the
+    lacquer's, the copper's through it, the bare copper's). The bare and the coated copper, of
+    one normal, merge; the lacquer's own reflection keeps the lacquer's normal and its cone
+    (it used to be blended with the bare copper's, slot by slot, onto a normal in between)."""
+    bump = np.array([0.3, 0.0, 1.0]) / np.linalg.norm([0.3, 0.0, 1.0])
+    stack = Stack([Layer(COPPER, normal=bump), Layer(LACQUER, mode="coat", normal=(0, 0, 1), presence=0.7)])
+    lobes = stack.collapse(dtype=np.float64)
+    refl = [lobes.lobes[k] for k in L.REFLECTION]
+    own = [r for r in refl if np.allclose(r.normal[0], [0, 0, 1], atol=1e-12)]
+    copper = [r for r in refl if np.allclose(r.normal[0], bump, atol=1e-12)]
+    assert len(own) == 1 and len(copper) == 1
+    np.testing.assert_allclose(own[0].cperp[0], [0.7 * 0.05] * 3, rtol=1e-9)
+    assert us.model.constants.exponent_to_cone(own[0].p_t[0]) == pytest.approx(0.5, rel=1e-6)
+    ratio = copper[0].cperp[0] / copper[0].cperp[0].max()
+    np.testing.assert_allclose(ratio, np.array([0.955, 0.637, 0.538]) / 0.955, rtol=1e-6)
+
+
 def _random_stack(rng, n_layers):
     layers = []
     for i in range(n_layers):

@@ -19,7 +19,7 @@ stored once, arrays given to several layers once) and calls
    :func:`~usdsmits.model.lobes.layer_point` (computed once per call for a layer
    whose parameters do not vary, then given the point's frame); the back face has
    the same lobes with η inverted;
-2. ``over``: α·L and (1 − α)·below, every lobe of both kept (:func:`_over`);
+2. ``over``: α·L + (1 − α)·below, the closest lobes of the two paired (:func:`_over`);
    ``coat``: the paths of :func:`_coat` through the interaction table, then back to
    capacity; then blended by presence. A layer whose presence is 0 at a point is
    skipped there (the result is what is below, exactly) and one whose presence is 1
@@ -413,6 +413,8 @@ def _cone(W, a):
 def _mirror_gap(W, a, b):
     """Degrees between the mirror directions of two lobes' normals (twice the angle between
     the normals): 0 for lobes of one frame, so those merge by cone angle alone."""
+    if W[a + R_N] == W[b + R_N] and W[a + R_N + 1] == W[b + R_N + 1] and W[a + R_N + 2] == W[b + R_N + 2]:
+        return 0.0
     d = W[a + R_N] * W[b + R_N] + W[a + R_N + 1] * W[b + R_N + 1] + W[a + R_N + 2] * W[b + R_N + 2]
     if d >= 1.0:
         return 0.0
@@ -479,31 +481,51 @@ def _to_capacity(W, LA, C, st, b):
             continue
         for j in range(1, n):
             _reposition(W, LA, b, cat, j + 1, j)
-        while n > 2:
-            best, other = 0, 1
-            gap = np.inf
-            for i in range(n - 1):
-                ai = LA[_at(b, cat, i)]
-                for j in range(i + 1, n):
-                    aj = LA[_at(b, cat, j)]
-                    g = abs(_cone(W, aj) - _cone(W, ai)) + _mirror_gap(W, ai, aj)
-                    if g < gap:
-                        gap = g
-                        best, other = i, j
-            o = _alloc(st)
-            _combine(cat, W, LA[_at(b, cat, best)], 1.0, LA[_at(b, cat, other)], 1.0, o)
-            LA[_at(b, cat, best)] = o
-            for j in range(other, n - 1):
-                LA[_at(b, cat, j)] = LA[_at(b, cat, j + 1)]
-            n -= 1
+        C[b * N_CATS + cat] = _merge_closest(W, LA, st, b, cat, n, 2, True)
+
+
+@numba.njit(**_jit)
+def _merge_closest(W, LA, st, b, cat, n, target, sorted_list):
+    """Merge the two closest lobes of category ``cat`` of list ``b`` (cone angle plus the angle
+    between their mirror directions) until ``target`` remain; returns the count. A sorted list
+    stays sorted."""
+    # lobes of one frame in a sorted list: the closest pair is a neighbouring one
+    adjacent = sorted_list
+    if adjacent:
+        a0 = LA[_at(b, cat, 0)]
+        for j in range(1, n):
+            if _mirror_gap(W, a0, LA[_at(b, cat, j)]) != 0.0:
+                adjacent = False
+                break
+    while n > target:
+        best, other = 0, 1
+        gap = np.inf
+        for i in range(n - 1):
+            ai = LA[_at(b, cat, i)]
+            ci = _cone(W, ai)
+            for j in range(i + 1, i + 2 if adjacent else n):
+                aj = LA[_at(b, cat, j)]
+                g = abs(_cone(W, aj) - ci) + _mirror_gap(W, ai, aj)
+                if g < gap:
+                    gap = g
+                    best, other = i, j
+        o = _alloc(st)
+        _combine(cat, W, LA[_at(b, cat, best)], 1.0, LA[_at(b, cat, other)], 1.0, o)
+        LA[_at(b, cat, best)] = o
+        for j in range(other, n - 1):
+            LA[_at(b, cat, j)] = LA[_at(b, cat, j + 1)]
+        n -= 1
+        if sorted_list:
             _reposition(W, LA, b, cat, n, best)
-        C[b * N_CATS + cat] = n
+    return n
 
 
 @numba.njit(**_jit)
 def _over(W, LA, C, st, top, below, alpha, out):
-    """α·top and (1 − α)·below, every lobe of both within a category (black results dropped);
-    ``_to_capacity`` then merges the closest where there are more than the slots."""
+    """α·top + (1 − α)·below within a category (black results dropped): the lobes of both,
+    the closest pairs merged until there are as many as the layer with more had, so a blend
+    by presence holds no more lobes than its layers (DESIGN §4's slot-by-slot blend, with the
+    pairs chosen by closeness rather than by position)."""
     for cat in range(N_CATS):
         m = 0
         for src, w in ((top, alpha), (below, 1.0 - alpha)):
@@ -515,6 +537,9 @@ def _over(W, LA, C, st, top, below, alpha, out):
                     m += 1
                 else:
                     _free_last(st, o)
+        keep = max(C[top * N_CATS + cat], C[below * N_CATS + cat])
+        if cat != CAT_D and cat != CAT_TD:
+            m = _merge_closest(W, LA, st, out, cat, m, keep, False)
         C[out * N_CATS + cat] = m
 
 
