@@ -1597,30 +1597,49 @@ def _smits_albedo_nodes(desc):
     cosines (:data:`_GLMU`): the diffuse (C⊥·g(μo)·g(μi) + C∥)·μi/π has albedo C⊥·g(μo)·20/21 + C∥
     (g(μ) = 1 − (1 − μ)⁵), a normalized highlight C⊥·A(μ; p) + (C∥ − C⊥)·B(μ; p) with the model's
     own tables (``usdsmits.model.tables``: A the albedo its normalization reaches, B the Schlick
-    blend), bilinear in (√μ, ln p)."""
+    blend), bilinear in (√μ, ln p). One compiled pass per point."""
     from usdsmits.model.tables import highlight_tables
 
     ht = highlight_tables()
-    Dp, Dq = desc["D"]
-    mu = _GLMU
-    out = Dp[:, None, :] * (_G * (20.0 / 21.0))[None, :, None] + Dq[:, None, :]
-    fx = np.clip((np.sqrt(mu) - ht.x[0]) / (ht.x[1] - ht.x[0]), 0.0, ht.n_x - 1 - 1e-9)
-    i = fx.astype(np.int64)
-    a = (fx - i)[None, :]
-    for h in range(desc["Hc"].shape[0]):
-        lp = np.log(np.maximum(K.cone_to_exponent(desc["Hc"][h]), 1e-300))
-        fp = np.clip((lp - ht.log_p_min) / ht.log_p_step, 0.0, ht.n_p - 1 - 1e-9)
-        j = fp.astype(np.int64)[:, None]
-        b = (fp - np.floor(fp))[:, None]
+    Dp, Dq = (np.ascontiguousarray(x, dtype=np.float64) for x in desc["D"])
+    P = Dp.shape[0]
+    H = desc["Hc"].shape[0]
+    Hc = np.ascontiguousarray(np.broadcast_to(desc["Hc"], (H, P)), dtype=np.float64)
+    Hp = np.ascontiguousarray(np.broadcast_to(desc["Hp"], (H, P, 3)), dtype=np.float64)
+    Hq = np.ascontiguousarray(np.broadcast_to(desc["Hq"], (H, P, 3)), dtype=np.float64)
+    fx = np.clip((np.sqrt(_GLMU) - ht.x[0]) / (ht.x[1] - ht.x[0]), 0.0, ht.n_x - 1 - 1e-9)
+    out = np.empty((P, _GLMU.size, 3))
+    _nb_albedo_nodes(Dp, Dq, Hc, Hp, Hq, _G * (20.0 / 21.0), fx, float(ht.log_p_min), float(ht.log_p_step),
+                     ht.albedo, ht.fresnel, math.log(1.0 / K.CONE_PEAK_FRACTION), out)
+    return out
 
-        def at(T):
-            return ((1 - a) * (1 - b) * T[j, i] + a * (1 - b) * T[j, i + 1] + (1 - a) * b * T[j + 1, i]
-                    + a * b * T[j + 1, i + 1])
 
-        A, B = at(ht.albedo), at(ht.fresnel)
-        cp, cq = desc["Hp"][h], desc["Hq"][h]
-        out = out + cp[:, None, :] * A[..., None] + (cq - cp)[:, None, :] * B[..., None]
-    return np.ascontiguousarray(out)
+@_nb.njit(**_NJF)
+def _nb_albedo_nodes(Dp, Dq, Hc, Hp, Hq, g2021, fx, log_p_min, log_p_step, TA, TB, ln_peak, out):
+    n_p = TA.shape[0]
+    nmu = fx.shape[0]
+    for i in range(Dp.shape[0]):
+        for n in range(nmu):
+            for c in range(3):
+                out[i, n, c] = Dp[i, c] * g2021[n] + Dq[i, c]
+        for h in range(Hc.shape[0]):
+            half = math.radians(Hc[h, i]) * 0.5
+            sh = math.sin(half)
+            p = ln_peak / (sh * sh) if sh != 0.0 else 1e300
+            lp = math.log(max(p, 1e-300))
+            fp = min(max((lp - log_p_min) / log_p_step, 0.0), n_p - 1 - 1e-9)
+            j = int(fp)
+            b = fp - math.floor(fp)
+            for n in range(nmu):
+                k = int(fx[n])
+                a = fx[n] - k
+                A = ((1 - a) * (1 - b) * TA[j, k] + a * (1 - b) * TA[j, k + 1] + (1 - a) * b * TA[j + 1, k]
+                     + a * b * TA[j + 1, k + 1])
+                B = ((1 - a) * (1 - b) * TB[j, k] + a * (1 - b) * TB[j, k + 1] + (1 - a) * b * TB[j + 1, k]
+                     + a * b * TB[j + 1, k + 1])
+                for c in range(3):
+                    cp = Hp[h, i, c]
+                    out[i, n, c] += cp * A + (Hq[h, i, c] - cp) * B
 
 
 @lru_cache(maxsize=1)
@@ -2211,19 +2230,26 @@ def _refit_metal(a, q, sn, eavg, sw, b, t, M, ridge):
         for r in range(8):
             for k in range(8):
                 M[r, k] = 0.0
-        row = np.zeros(7)
         for c in range(3):
+            # a node's row has three entries (at c, 3 + c and 6): accumulate only those
+            i0, i1 = c, 3 + c
             for n in range(nmu):
-                for k in range(7):
-                    row[k] = 0.0
-                row[c] = sn[0, n] - sn[1, n]
-                row[3 + c] = -sn[2, n]
-                row[6] = sn[1, n] + fms[c] * (1 - sn[0, n])
-                for r in range(7):
-                    if row[r] != 0.0:
-                        for k in range(7):
-                            M[r, k] += row[r] * row[k]
-                        M[r, 7] += row[r] * a[n, c]
+                r0 = sn[0, n] - sn[1, n]
+                r1 = -sn[2, n]
+                r2 = sn[1, n] + fms[c] * (1 - sn[0, n])
+                y = a[n, c]
+                M[i0, i0] += r0 * r0
+                M[i0, i1] += r0 * r1
+                M[i0, 6] += r0 * r2
+                M[i0, 7] += r0 * y
+                M[i1, i0] += r1 * r0
+                M[i1, i1] += r1 * r1
+                M[i1, 6] += r1 * r2
+                M[i1, 7] += r1 * y
+                M[6, i0] += r2 * r0
+                M[6, i1] += r2 * r1
+                M[6, 6] += r2 * r2
+                M[6, 7] += r2 * y
         lam = ridge * nmu
         for r in range(7):
             M[r, r] += lam
@@ -2256,6 +2282,8 @@ def _refit_mixed(a, q, sn, Ed, ET, cells, rough, eavg, m, tw, eta, sw, b, s, rid
     ni = len(_REFIT_IORS)
     nw = len(_REFIT_WEIGHTS)
     lam = ridge * nmu
+    cb = np.empty(3)
+    cs = np.empty(3)
     for ie in range(ni + 1):
         e = eta if ie == ni else _REFIT_IORS[ie]
         for iw in range(nw + 1):
@@ -2265,8 +2293,9 @@ def _refit_mixed(a, q, sn, Ed, ET, cells, rough, eavg, m, tw, eta, sw, b, s, rid
             f0 = ((e - 1.0) / (e + 1.0)) ** 2
             eta_eff = mf._nb_f0_to_ior(min(w * f0, 0.99999))
             _diel_nodes(ET, cells, rough, eta_eff, Ed)
-            cb = [b0[0], b0[1], b0[2]]
-            cs = [s0[0], s0[1], s0[2]]
+            for c in range(3):
+                cb[c] = b0[c]
+                cs[c] = s0[c]
             res = 0.0
             for it in range(2):
                 res = 0.0
