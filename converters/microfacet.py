@@ -324,21 +324,29 @@ _R = np.linspace(0.0, 1.0, 33)            # roughness axis (α = r²)
 _SF0 = np.linspace(0.0, 1.0, 17)          # sqrt(F0) axis
 
 
-@lru_cache(maxsize=1)
-def _tables():
-    """E(μ, r, √F0): single-scattering GGX albedo with dielectric Fresnel of
-    F0 = √F0² (last column: F = 1). Built once by VNDF quadrature (24×24)."""
+def _vndf_quadrature():
+    """The VNDF quadrature of :func:`_tables` and :func:`_schlick_tables` on their (μ, r) axes
+    (flattened): cosines μ, h·wo per node, the G2/G1 weight (0 below the horizon) and the node
+    weights."""
     mu = np.maximum(_MU, 1e-3)
     M, Rr = np.meshgrid(mu, _R, indexing="ij")
     M, Rr = M.ravel(), Rr.ravel()
     wo = np.stack([np.sqrt(1.0 - M * M), np.zeros_like(M), M], -1)
     alpha = alpha_from_roughness(Rr)
-    h, dq = vndf_grid(wo, alpha, 32)
+    h, _ = vndf_grid(wo, alpha, 32)
     _, W = _u1_rows(32)
     wq = np.repeat(W * 32, 32)
     coh = np.maximum(np.sum(wo[:, None, :] * h, -1), 0.0)
     wi = 2.0 * coh[..., None] * h - wo[:, None, :]
     g = np.where(wi[..., 2] > 0, smith_G2(M[:, None], wi[..., 2], alpha[:, None]) / smith_G1(M[:, None], alpha[:, None]), 0.0)
+    return M, coh, g, wq
+
+
+@lru_cache(maxsize=1)
+def _tables():
+    """E(μ, r, √F0): single-scattering GGX albedo with dielectric Fresnel of
+    F0 = √F0² (last column: F = 1). Built once by VNDF quadrature (24×24)."""
+    M, coh, g, wq = _vndf_quadrature()
     out = np.empty((M.size, _SF0.size))
     for j, s in enumerate(_SF0):
         if j == _SF0.size - 1:
@@ -355,17 +363,7 @@ def _schlick_tables():
     moments ∫G·w, ∫(1 − h·wo)⁵·G·w and ∫(h·wo)(1 − h·wo)⁶·G·w of the same VNDF quadrature, so that
     a Schlick / F82-tint Fresnel F0·(1 − u⁵) + u⁵ − b·c·u⁶ (u = 1 − c, c = h·wo) has directional
     albedo F0·(E − E₅) + E₅ − b·E₆ (OpenPBR's metal, before the clamp to [0, 1])."""
-    mu = np.maximum(_MU, 1e-3)
-    M, Rr = np.meshgrid(mu, _R, indexing="ij")
-    M, Rr = M.ravel(), Rr.ravel()
-    wo = np.stack([np.sqrt(1.0 - M * M), np.zeros_like(M), M], -1)
-    alpha = alpha_from_roughness(Rr)
-    h, dq = vndf_grid(wo, alpha, 32)
-    _, W = _u1_rows(32)
-    wq = np.repeat(W * 32, 32)
-    coh = np.maximum(np.sum(wo[:, None, :] * h, -1), 0.0)
-    wi = 2.0 * coh[..., None] * h - wo[:, None, :]
-    g = np.where(wi[..., 2] > 0, smith_G2(M[:, None], wi[..., 2], alpha[:, None]) / smith_G1(M[:, None], alpha[:, None]), 0.0)
+    _, coh, g, wq = _vndf_quadrature()
     u = 1.0 - coh
     gw = g * wq
     out = np.stack([np.mean(gw, axis=1), np.mean(u ** 5 * gw, axis=1), np.mean(coh * u ** 6 * gw, axis=1)], -1)
