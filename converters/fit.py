@@ -2266,8 +2266,9 @@ def _refit_metal(a, q, sn, eavg, sw, b, t, M, ridge):
 @_nb.njit(**_NJF)
 def _refit_mixed(a, q, sn, Ed, ET, cells, rough, eavg, m, tw, eta, sw, b, s, ridge):
     """A partly metallic point's (specular_ior, specular_weight, base_color, specular_color)
-    refitted to the source albedo ``a``: for each specular IOR and weight tried (the fit's own and
-    _REFIT_IORS × _REFIT_WEIGHTS) per channel the linear least squares in (base color b, specular
+    refitted to the source albedo ``a``: for each specular IOR and weight tried (in two stages: the
+    fit's own IOR and _REFIT_IORS at the fit's weight, then _REFIT_WEIGHTS at the best of those
+    IORs) per channel the linear least squares in (base color b, specular
     color s) of m·sw·[b(E − E₅) + E₅ − z·E₆ + fms(1 − E)] + (1 − m)[s·E_d + (1 − tw)·b·(1 − E_d)]
     (E_d the dielectric albedo at the IOR sw modulates; z, fms of the F82 tint, which is s, from
     the previous iterate, two iterations), GL-weighted, ridge toward the fit; the least residual
@@ -2284,60 +2285,62 @@ def _refit_mixed(a, q, sn, Ed, ET, cells, rough, eavg, m, tw, eta, sw, b, s, rid
     lam = ridge * nmu
     cb = np.empty(3)
     cs = np.empty(3)
-    for ie in range(ni + 1):
-        e = eta if ie == ni else _REFIT_IORS[ie]
-        for iw in range(nw + 1):
-            w = sw if iw == nw else _REFIT_WEIGHTS[iw]
-            if ie == ni and iw != nw:
-                continue
-            f0 = ((e - 1.0) / (e + 1.0)) ** 2
-            eta_eff = mf._nb_f0_to_ior(min(w * f0, 0.99999))
-            _diel_nodes(ET, cells, rough, eta_eff, Ed)
-            for c in range(3):
-                cb[c] = b0[c]
-                cs[c] = s0[c]
+    # two stages: the IORs at the fit's own weight, then the weights at the best IOR
+    for k in range(ni + 1 + nw):
+        if k <= ni:
+            e = eta if k == ni else _REFIT_IORS[k]
+            w = sw
+        else:
+            e = be
+            w = _REFIT_WEIGHTS[k - ni - 1]
+        f0 = ((e - 1.0) / (e + 1.0)) ** 2
+        eta_eff = mf._nb_f0_to_ior(min(w * f0, 0.99999))
+        _diel_nodes(ET, cells, rough, eta_eff, Ed)
+        for c in range(3):
+            cb[c] = b0[c]
+            cs[c] = s0[c]
+        res = 0.0
+        for it in range(2):
             res = 0.0
-            for it in range(2):
-                res = 0.0
-                for c in range(3):
-                    z, fm = _f82_moments(cb[c], cs[c], eavg)
-                    a11 = 0.0
-                    a12 = 0.0
-                    a22 = 0.0
-                    r1 = 0.0
-                    r2 = 0.0
-                    for n in range(nmu):
-                        wn = q[1, n] * nmu
-                        pb = m * w * (sn[0, n] - sn[1, n]) + (1 - m) * (1 - tw) * (1 - Ed[n])
-                        ps = (1 - m) * Ed[n]
-                        rhs = a[n, c] - m * w * (sn[1, n] - z * sn[2, n] + fm * (1 - sn[0, n]))
-                        a11 += wn * pb * pb
-                        a12 += wn * pb * ps
-                        a22 += wn * ps * ps
-                        r1 += wn * pb * rhs
-                        r2 += wn * ps * rhs
-                    a11 += lam
-                    a22 += lam
-                    r1 += lam * b0[c]
-                    r2 += lam * s0[c]
-                    det = a11 * a22 - a12 * a12
-                    if abs(det) < 1e-300:
-                        det = 1e-300
-                    xb = min(max((r1 * a22 - r2 * a12) / det, 0.0), 1.0)
-                    xs = min(max((a11 * r2 - a12 * r1) / det, 0.0), 1.0)
-                    for n in range(nmu):
-                        wn = q[1, n] * nmu
-                        pred = (m * w * (xb * (sn[0, n] - sn[1, n]) + sn[1, n] - z * sn[2, n] + fm * (1 - sn[0, n]))
-                                + (1 - m) * (xs * Ed[n] + (1 - tw) * xb * (1 - Ed[n])))
-                        res += wn * (pred - a[n, c]) ** 2
-                    res += lam * ((xb - b0[c]) ** 2 + (xs - s0[c]) ** 2)
-                    cb[c] = xb
-                    cs[c] = xs
-            if res < best:
-                best = res
-                be, bw = e, w
-                bb = (cb[0], cb[1], cb[2])
-                bs = (cs[0], cs[1], cs[2])
+            for c in range(3):
+                z, fm = _f82_moments(cb[c], cs[c], eavg)
+                a11 = 0.0
+                a12 = 0.0
+                a22 = 0.0
+                r1 = 0.0
+                r2 = 0.0
+                for n in range(nmu):
+                    wn = q[1, n] * nmu
+                    pb = m * w * (sn[0, n] - sn[1, n]) + (1 - m) * (1 - tw) * (1 - Ed[n])
+                    ps = (1 - m) * Ed[n]
+                    rhs = a[n, c] - m * w * (sn[1, n] - z * sn[2, n] + fm * (1 - sn[0, n]))
+                    a11 += wn * pb * pb
+                    a12 += wn * pb * ps
+                    a22 += wn * ps * ps
+                    r1 += wn * pb * rhs
+                    r2 += wn * ps * rhs
+                a11 += lam
+                a22 += lam
+                r1 += lam * b0[c]
+                r2 += lam * s0[c]
+                det = a11 * a22 - a12 * a12
+                if abs(det) < 1e-300:
+                    det = 1e-300
+                xb = min(max((r1 * a22 - r2 * a12) / det, 0.0), 1.0)
+                xs = min(max((a11 * r2 - a12 * r1) / det, 0.0), 1.0)
+                for n in range(nmu):
+                    wn = q[1, n] * nmu
+                    pred = (m * w * (xb * (sn[0, n] - sn[1, n]) + sn[1, n] - z * sn[2, n] + fm * (1 - sn[0, n]))
+                            + (1 - m) * (xs * Ed[n] + (1 - tw) * xb * (1 - Ed[n])))
+                    res += wn * (pred - a[n, c]) ** 2
+                res += lam * ((xb - b0[c]) ** 2 + (xs - s0[c]) ** 2)
+                cb[c] = xb
+                cs[c] = xs
+        if res < best:
+            best = res
+            be, bw = e, w
+            bb = (cb[0], cb[1], cb[2])
+            bs = (cs[0], cs[1], cs[2])
     for c in range(3):
         b[c] = bb[c]
         s[c] = bs[c]
