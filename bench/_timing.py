@@ -5,14 +5,15 @@ import time
 import numpy as np
 
 
-def median_time(fn, repeat):
-    """Median seconds of ``repeat`` calls of ``fn`` after one warm-up call."""
+def median_time(fn, repeat, clock=time.perf_counter):
+    """Median seconds of ``repeat`` calls of ``fn`` after one warm-up call, on ``clock``
+    (wall time by default; ``time.thread_time`` for the calling thread's CPU time)."""
     fn()
     times = []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0 = clock()
         fn()
-        times.append(time.perf_counter() - t0)
+        times.append(clock() - t0)
     return float(np.median(times))
 
 

@@ -37,7 +37,7 @@ sys.path.insert(0, ROOT)
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import usdsmits as us  # noqa: E402
-from _timing import interleaved_median_times  # noqa: E402
+from _timing import interleaved_median_times, median_time  # noqa: E402
 from usdsmits import Layer, Stack  # noqa: E402
 
 
@@ -77,13 +77,7 @@ def repeated(kind, n_layers, n_points, seed=0):
 
 def cpu_median(fn, repeat):
     """Median thread CPU seconds of ``repeat`` calls of ``fn`` after one warm-up call."""
-    fn()
-    times = []
-    for _ in range(repeat):
-        t0 = time.thread_time()
-        fn()
-        times.append(time.thread_time() - t0)
-    return float(np.median(times))
+    return median_time(fn, repeat, clock=time.thread_time)
 
 
 def _fit(x, y):

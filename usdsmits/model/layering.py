@@ -351,10 +351,7 @@ def _combine(cat, W, a, wa, b, wb, o):
             W[o + R_N], W[o + R_N + 1], W[o + R_N + 2] = nx, ny, nz
             W[o + R_T], W[o + R_T + 1], W[o + R_T + 2] = tx, ty, tz
         if cat == CAT_D or cat == CAT_TD:
-            W[o + R_PT] = 0.0
-            W[o + R_PB] = 0.0
-            W[o + R_ETA] = 1.0
-            W[o + R_FP] = 0.0
+            _no_cone(W, o)
         elif cat == CAT_S or cat == CAT_R:
             iso = W[a + R_PT] == W[a + R_PB] and W[b + R_PT] == W[b + R_PB]
             _blend(k, W, a, b, R_PT, R_CT, o)
@@ -374,6 +371,15 @@ def _combine(cat, W, a, wa, b, wb, o):
         W[o + R_CONE] = np.nan
     for q in range(6):
         W[o + q] = wa * W[a + q] + wb * W[b + q]
+
+
+@numba.njit(**_inline)
+def _no_cone(W, o):
+    """The cone fields of a diffuse record: no exponents, η 1, no Fresnel exponent."""
+    W[o + R_PT] = 0.0
+    W[o + R_PB] = 0.0
+    W[o + R_ETA] = 1.0
+    W[o + R_FP] = 0.0
 
 
 @numba.njit(**_inline)
@@ -463,10 +469,7 @@ def _to_capacity(W, LA, C, st, b):
                     a = LA[_at(b, cat, j)]
                     for q in range(6):
                         W[o + q] = W[o + q] + W[a + q]
-                W[o + R_PT] = 0.0
-                W[o + R_PB] = 0.0
-                W[o + R_ETA] = 1.0
-                W[o + R_FP] = 0.0
+                _no_cone(W, o)
             else:
                 _combine(cat, W, a0, 1.0, LA[_at(b, cat, 1)], 1.0, o)
                 for j in range(2, n):
@@ -676,10 +679,7 @@ def _coat(W, LA, C, st, top, up, bottom, bottom_t, out, trapped, X, XI):
                         flat = 1.0 - (0.5 * (sd + su) if bc == CAT_D else max(sd, su))
                         W[o + R_CPERP + q] = energy * (1.0 - flat) / _DIFFUSE_AVG2
                         W[o + R_CPAR + q] = energy * flat
-                    W[o + R_PT] = 0.0
-                    W[o + R_PB] = 0.0
-                    W[o + R_ETA] = 1.0
-                    W[o + R_FP] = 0.0
+                    _no_cone(W, o)
                 else:
                     for q in range(6):
                         W[o + q] = W[d + q] * W[b + q] * W[u + q]
@@ -700,10 +700,7 @@ def _coat(W, LA, C, st, top, up, bottom, bottom_t, out, trapped, X, XI):
                     energy = X[kd, q] * X[kb, q]
                     W[o + R_CPERP + q] = energy
                     W[o + R_CPAR + q] = energy
-                W[o + R_PT] = 0.0
-                W[o + R_PB] = 0.0
-                W[o + R_ETA] = 1.0
-                W[o + R_FP] = 0.0
+                _no_cone(W, o)
             else:
                 for q in range(6):
                     W[o + q] = W[d + q] * W[b + q]
