@@ -140,6 +140,43 @@ def rand(key, pid, dim):
 
 
 # ----------------------------------------------------------------------------------------------
+# sine and cosine together
+
+# fdlibm's split of pi/2 (33 + 53 bits) and its minimax polynomials of sin and cos on [-pi/4, pi/4]
+_INV_PIO2 = 6.36619772367581382433e-01
+_PIO2_1 = 1.57079632673412561417e+00
+_PIO2_1T = 6.07710050650619224932e-11
+_S1, _S2, _S3 = -1.66666666666666324348e-01, 8.33333333332248946124e-03, -1.98412698298579493134e-04
+_S4, _S5, _S6 = 2.75573137070700676789e-06, -2.50507602534068634195e-08, 1.58969099521155010221e-10
+_C1, _C2, _C3 = 4.16666666666666019037e-02, -1.38888888888741095749e-03, 2.48015872894767294178e-05
+_C4, _C5, _C6 = -2.75573143513906633035e-07, 2.08757232129817482790e-09, -1.13596475577881948265e-11
+
+
+@numba.njit(**_jit_inline)
+def sincos(x):
+    """(sin x, cos x) for ``|x| < 1e5`` to about one ulp, at once and without branches (libm's
+    ``sin`` and ``cos`` are two calls of ~10 ns each; the light samples need both of one angle)."""
+    k = math.floor(x * _INV_PIO2 + 0.5)
+    r = (x - k * _PIO2_1) - k * _PIO2_1T
+    z = r * r
+    sn = r + r * z * (_S1 + z * (_S2 + z * (_S3 + z * (_S4 + z * (_S5 + z * _S6)))))
+    hz = 0.5 * z
+    w = 1.0 - hz
+    cs = w + (((1.0 - w) - hz) + z * z * (_C1 + z * (_C2 + z * (_C3 + z * (_C4 + z * (_C5 + z * _C6))))))
+    q = np.int64(k) & 3
+    a = cs if q & 1 else sn
+    b = sn if q & 1 else cs
+    return (-a if q & 2 else a), (-b if (q + 1) & 2 else b)
+
+
+@numba.njit(**_jit)
+def sincos_many(x, s, c):
+    """:func:`sincos` of every element of ``x`` into ``s`` and ``c`` (the lights' numpy methods)."""
+    for i in range(x.size):
+        s[i], c[i] = sincos(x[i])
+
+
+# ----------------------------------------------------------------------------------------------
 # camera
 
 @numba.njit(**_jit)
@@ -541,12 +578,10 @@ def dome_tex_sample(par, k, blob, u0, u1):
     fx = min(max((u1 - a) / (b - a if b > a else 1.0), 0.0), 1.0 - 1e-12)
     uu = (x + fx) / w
     vv = (y + fy) / h
-    lon = math.pi * (1 - 2 * uu)
-    lat = math.pi * (0.5 - vv)
-    cl = math.cos(lat)
-    lx = cl * math.sin(lon)
-    ly = math.sin(lat)
-    lz = cl * math.cos(lon)
+    ly, cl = sincos(math.pi * (0.5 - vv))        # latitude
+    s_lon, c_lon = sincos(math.pi * (1 - 2 * uu))
+    lx = cl * s_lon
+    lz = cl * c_lon
     # world = local @ to_local.T (to_local is a rotation)
     wx = lx * blob[off] + ly * blob[off + 1] + lz * blob[off + 2]
     wy = lx * blob[off + 3] + ly * blob[off + 4] + lz * blob[off + 5]
@@ -632,8 +667,8 @@ def sample_light(kind, par, k, blob, px, py, pz, u0, u1):
     if kind == L_DOME:
         z = 1 - 2 * u0
         r = math.sqrt(max(0.0, 1 - z * z))
-        phi = 2 * math.pi * u1
-        return r * math.cos(phi), r * math.sin(phi), z, er, eg, eb, inf, _INV_4PI, False
+        s_phi, c_phi = sincos(2 * math.pi * u1)
+        return r * c_phi, r * s_phi, z, er, eg, eb, inf, _INV_4PI, False
     if kind == L_DISTANT_DELTA:
         return par[k, 3], par[k, 4], par[k, 5], er, eg, eb, inf, inf, True
     if kind == L_DISTANT_CONE:
@@ -643,9 +678,9 @@ def sample_light(kind, par, k, blob, px, py, pz, u0, u1):
         cos_max = par[k, 6]
         cos_t = 1.0 - u0 * (1.0 - cos_max)
         sin_t = math.sqrt(max(0.0, 1.0 - cos_t * cos_t))
-        phi = 2 * math.pi * u1
-        c = sin_t * math.cos(phi)
-        s = sin_t * math.sin(phi)
+        s_phi, c_phi = sincos(2 * math.pi * u1)
+        c = sin_t * c_phi
+        s = sin_t * s_phi
         # the axis' frame _frame(ax, ay, az) and the cone's pdf, precomputed by encode_lights
         return (par[k, 8] * c + par[k, 11] * s + ax * cos_t, par[k, 9] * c + par[k, 12] * s + ay * cos_t,
                 par[k, 10] * c + par[k, 13] * s + az * cos_t, er, eg, eb, inf, par[k, 7], False)
@@ -931,10 +966,10 @@ def texel_rays(key, p0, spp, first, cam_spp, org, frames, ng, o, d, pid):
         u1 = rand(key, p, 1)
         t = pix // cam_spp - first
         r = math.sqrt(u0)
-        phi = 2.0 * math.pi * u1
+        s_phi, c_phi = sincos(2.0 * math.pi * u1)
         z = math.sqrt(max(1.0 - u0, 0.0))
-        rc = r * math.cos(phi)
-        rs = r * math.sin(phi)
+        rc = r * c_phi
+        rs = r * s_phi
         dx = rc * frames[t, 0] + rs * frames[t, 3] + z * frames[t, 6]
         dy = rc * frames[t, 1] + rs * frames[t, 4] + z * frames[t, 7]
         dz = rc * frames[t, 2] + rs * frames[t, 5] + z * frames[t, 8]

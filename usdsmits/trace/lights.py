@@ -131,14 +131,25 @@ def _frame(n):
     return t, bt
 
 
+def _sincos(x):
+    """(sin x, cos x) as the light kernels compute them (:func:`usdsmits.trace._wavefront.sincos`),
+    so a light's own ``sample`` and the integrator's kernels give the same directions."""
+    from usdsmits.trace import _wavefront as _wf
+
+    x = np.ascontiguousarray(x, np.float64)
+    s, c = np.empty_like(x), np.empty_like(x)
+    _wf.sincos_many(x.reshape(-1), s.reshape(-1), c.reshape(-1))
+    return s, c
+
+
 def _sample_cone(axis, cos_max, u):
     """Uniform directions in the cone around unit ``axis`` (3,) or (N,3); returns (N,3)."""
     cos_t = 1.0 - u[:, 0] * (1.0 - cos_max)
     sin_t = np.sqrt(np.maximum(0.0, 1.0 - cos_t * cos_t))
-    phi = 2 * math.pi * u[:, 1]
+    s_phi, c_phi = _sincos(2 * math.pi * u[:, 1])
     axis = np.broadcast_to(axis, u.shape[:1] + (3,))
     t, b = _frame(axis)
-    return (t * (sin_t * np.cos(phi))[:, None] + b * (sin_t * np.sin(phi))[:, None]
+    return (t * (sin_t * c_phi)[:, None] + b * (sin_t * s_phi)[:, None]
             + axis * cos_t[:, None])
 
 
@@ -477,10 +488,9 @@ class DomeLight(Light):
 
     @staticmethod
     def _dir_from_uv(u, v):
-        lon = math.pi * (1 - 2 * u)
-        lat = math.pi * (0.5 - v)
-        cl = np.cos(lat)
-        return np.stack([cl * np.sin(lon), np.sin(lat), cl * np.cos(lon)], -1)
+        s_lat, cl = _sincos(math.pi * (0.5 - v))
+        s_lon, c_lon = _sincos(math.pi * (1 - 2 * u))
+        return np.stack([cl * s_lon, s_lat, cl * c_lon], -1)
 
     @staticmethod
     def _uv_from_dir(d):
@@ -521,8 +531,8 @@ class DomeLight(Light):
         if self.texture is None:
             z = 1 - 2 * u[:, 0]
             r = np.sqrt(np.maximum(0.0, 1 - z * z))
-            phi = 2 * math.pi * u[:, 1]
-            wi = np.stack([r * np.cos(phi), r * np.sin(phi), z], -1)
+            s_phi, c_phi = _sincos(2 * math.pi * u[:, 1])
+            wi = np.stack([r * c_phi, r * s_phi, z], -1)
             return (wi, np.broadcast_to(self.emission, (n, 3)).copy(), np.full(n, np.inf),
                     np.full(n, _INV_4PI))
         # the kernel of the integrator (usdsmits.trace._wavefront.dome_tex_sample): the row from
