@@ -759,7 +759,7 @@ def _check_vectors(buf, off, sizes, meta, entries):
 
 @numba.njit(**_jit)
 def _collapse_loop(buf_, off_, strd_, sizes_, modes, P, F_, alive, memo_, W_, LA_, C_, st_, vec_, cached_live_,
-                   X_, XI_):
+                   X_, XI_, front_only):
     """The loop over points of :func:`_collapse_points` (scratch arrays from the caller, used
     through :func:`~usdsmits.model.lobes.unmanaged` views).
 
@@ -768,6 +768,10 @@ def _collapse_loop(buf_, off_, strd_, sizes_, modes, P, F_, alive, memo_, W_, LA
     its transmitted highlights (η inverted), then two pools that the layers of a point fill in
     turn (a layer's results only refer to its own pool, the layer records and the pool of the
     layer before). Lists hold record addresses.
+
+    ``front_only``: the stack's back-face lists are not combined (nor stored): the front face's
+    lobes never read them (a coat's front sees the layer's own back face, not the stack's), so
+    they come out the same.
     """
     buf, off, strd, sizes = unmanaged(buf_), unmanaged(off_), unmanaged(strd_), unmanaged(sizes_)
     W, LA, C, st = unmanaged(W_), unmanaged(LA_), unmanaged(C_), unmanaged(st_)
@@ -900,25 +904,28 @@ def _collapse_loop(buf_, off_, strd_, sizes_, modes, P, F_, alive, memo_, W_, LA
             else:
                 _coat(W, LA, C, st, _LF, _LB, front, front, _NF, trapped, X, XI)
                 _to_capacity(W, LA, C, st, _NF)
-                # seen from below: the stack beneath lies on top of this layer's back face
-                _coat(W, LA, C, st, back, front, _LB, _LB, _NB, trapped, X, XI)
-                _to_capacity(W, LA, C, st, _NB)
                 new_front, new_back = _NF, _NB
+                if not front_only:
+                    # seen from below: the stack beneath lies on top of this layer's back face
+                    _coat(W, LA, C, st, back, front, _LB, _LB, _NB, trapped, X, XI)
+                    _to_capacity(W, LA, C, st, _NB)
             if alpha == 1.0:
                 # α·L + (1 − α)·below is L, exactly
                 _copy_list(LA, C, new_front, tmp)
                 front, tmp = tmp, front
-                _copy_list(LA, C, new_back, tmp)
-                back, tmp = tmp, back
+                if not front_only:
+                    _copy_list(LA, C, new_back, tmp)
+                    back, tmp = tmp, back
                 continue
             _over(W, LA, C, st, new_front, front, alpha, tmp)
             _to_capacity(W, LA, C, st, tmp)
             front, tmp = tmp, front
-            _over(W, LA, C, st, new_back, back, alpha, tmp)
-            _to_capacity(W, LA, C, st, tmp)
-            back, tmp = tmp, back
+            if not front_only:
+                _over(W, LA, C, st, new_back, back, alpha, tmp)
+                _to_capacity(W, LA, C, st, tmp)
+                back, tmp = tmp, back
         # this point's lobes into the full layout (each slot its own frame)
-        for face in range(2):
+        for face in range(1 if front_only else 2):
             lst = front if face == 0 else back
             for cat in range(N_CATS):
                 first = face * LY.SLOTS_PER_FACE + LB.CAT_FIRST_SLOT[cat]
@@ -1012,12 +1019,12 @@ def _put_empty(s, i, F):
 
 
 @numba.njit(**_jit)
-def _collapse_points(buf, meta, comps, modes, P, like):
+def _collapse_points(buf, meta, comps, modes, P, like, front_only=False):
     """The per-point collapse (see :func:`_collapse`). Returns (F, full, n_rows, slot_row,
     slot_frame, face_normal, error, error_entry): the kernels' field array F (n_rows, P) in the
     dtype of ``like``, the full layout it was compacted from (its last rows hold the Fresnel
     exponents of transmitted highlights); error ≠ 0 means a bad vector or an exhausted record
-    pool (nothing else is valid then)."""
+    pool (nothing else is valid then). ``front_only``: the back face's slots stay empty."""
     n_layers = modes.size
     n_entries = meta.shape[0]
     E = LB.ENTRIES_PER_LAYER
@@ -1056,7 +1063,7 @@ def _collapse_points(buf, meta, comps, modes, P, like):
     _collapse_loop(buf, off, strd, sizes, modes, P, F, alive, memo, W,
                    np.zeros(_N_LISTS * N_CATS * _MAXN, dtype=np.int64), np.zeros(_N_LISTS * N_CATS, dtype=np.int64),
                    st, np.zeros(3), np.zeros((n_layers, N_CATS), dtype=np.bool_), np.zeros((32, 5)),
-                   np.zeros((32, 2), dtype=np.int64))
+                   np.zeros((32, 2), dtype=np.int64), front_only)
     if st[2]:
         return F[:0, :P], F, 0, slot_row, slot_frame, face_normal, 3, -1
     # the layout: occupied slots (a lobe at some point) in slot order, each preceded by its
@@ -1157,7 +1164,7 @@ def _entry_comps(n_layers):
     return np.array(LB.ENTRY_COMPS * n_layers + (3, 3, 3), dtype=np.int64), frozenset(vectors)
 
 
-def _collapse(self: Stack, normal=None, tangent=None, face_normal=None, dtype=np.float32) -> LobeSet:
+def _collapse(self: Stack, normal=None, tangent=None, face_normal=None, dtype=np.float32, faces="both") -> LobeSet:
     """Collapse the stack to one lobe set of fixed capacity (DESIGN §4), point by point.
 
     Parameters
@@ -1170,6 +1177,10 @@ def _collapse(self: Stack, normal=None, tangent=None, face_normal=None, dtype=np
         Decides the face (default ``normal``).
     dtype : float32 (default) or float64
         Of the kernels' field array; the :class:`Lobe` objects of ``.lobes`` are float64.
+    faces : "both" (default) or "front"
+        ``"front"``: only the front face's lobes (the back face's slots stay empty; about half
+        the work), for callers that read the front face alone (the bake's fits). They are the
+        same lobes, bit for bit, as those of a ``"both"`` collapse.
 
     Returns
     -------
@@ -1182,6 +1193,8 @@ def _collapse(self: Stack, normal=None, tangent=None, face_normal=None, dtype=np
     dtype = np.dtype(dtype)
     if dtype not in (np.float32, np.float64):
         raise SmitsError(f"dtype: float32 or float64, not {dtype}")
+    if faces not in ("both", "front"):
+        raise SmitsError(f"faces: 'both' or 'front', not {faces!r}")
     n = _DEFAULT_NORMAL if normal is None else _vector_entry(normal, "normal")
     t = _DEFAULT_TANGENT if tangent is None else _vector_entry(tangent, "tangent")
     fn = None if face_normal is None else _vector_entry(face_normal, "face_normal")
@@ -1205,15 +1218,15 @@ def _collapse(self: Stack, normal=None, tangent=None, face_normal=None, dtype=np
     comps, shared = _entry_comps(len(self.layers))
     buf, meta = pack_entries(arrays, shared)
     source = (buf, meta, comps, np.array(modes, dtype=np.int64), P)
-    return _lobe_set(source, dtype, self.emissive_color, self.opacity, len(self.layers))
+    return _lobe_set(source, dtype, self.emissive_color, self.opacity, len(self.layers), faces == "front")
 
 
 _LIKE = {np.dtype(np.float32): np.empty(0, np.float32), np.dtype(np.float64): np.empty(0, np.float64)}
 
 
-def _lobe_set(source, dtype, emission, opacity, n_layers):
+def _lobe_set(source, dtype, emission, opacity, n_layers, front_only=False):
     """Run the compiled collapse on packed inputs; the LobeSet of its field array."""
-    F, full, n_rows, slot_row, slot_frame, face, err, entry = _collapse_points(*source, _LIKE[dtype])
+    F, full, n_rows, slot_row, slot_frame, face, err, entry = _collapse_points(*source, _LIKE[dtype], front_only)
     if err == 3:
         raise RuntimeError("layer collapse: record pool exhausted (a bug)")
     if err:
@@ -1230,11 +1243,11 @@ def _lobe_set(source, dtype, emission, opacity, n_layers):
         # float64 Lobe objects: of this field array, or of the same collapse in float64
         if dtype == np.float64:
             return _lobes_of_fields(F, fresnel, slot_row, slot_frame)
-        F64, full64, _, rows, frames, _, _, _ = _collapse_points(*source, _LIKE[np.dtype(np.float64)])
+        F64, full64, _, rows, frames, _, _, _ = _collapse_points(*source, _LIKE[np.dtype(np.float64)], front_only)
         return _lobes_of_fields(F64, full64[_FULL_ROWS - LY.N_SLOTS:, :F64.shape[1]], rows, frames)
 
     def astype(new_dtype):
-        return _lobe_set(source, np.dtype(new_dtype), emission, opacity, n_layers)
+        return _lobe_set(source, np.dtype(new_dtype), emission, opacity, n_layers, front_only)
 
     return LobeSet.from_fields(F, slot_row, slot_frame, face, dtype=dtype, emission=emission, opacity=opacity,
                                lobes=lobes, astype=astype)
@@ -1306,6 +1319,80 @@ def _energy_points(cat, recs, out):
         out[i] = _energy(cat, W, 0)
 
 
+@numba.njit(**_inline)
+def _load_record(W, o, i, cat, cp, cq, nn, tt, pt, pb, eta, fp):
+    """Point ``i`` of a Lobe's arrays (broadcast to the points) as the record at ``W[o:]``, the
+    fields :func:`_records_of` sets (scratch NaN)."""
+    for f in range(R_SCRATCH):
+        W[o + f] = 0.0
+    for f in range(R_SCRATCH, N_REC):
+        W[o + f] = np.nan
+    for c in range(3):
+        W[o + R_CPERP + c] = cp[i, c]
+        W[o + R_CPAR + c] = cq[i, c]
+        W[o + R_N + c] = nn[i, c]
+        W[o + R_T + c] = tt[i, c]
+    W[o + R_ETA] = 1.0
+    if cat == CAT_S or cat == CAT_R:
+        W[o + R_PT] = pt[i]
+        W[o + R_PB] = pb[i]
+    elif cat == CAT_TS or cat == CAT_TR:
+        W[o + R_PT] = pt[i]
+        W[o + R_PB] = pt[i]
+        W[o + R_ETA] = eta[i]
+        W[o + R_FP] = fp[i]
+
+
+@numba.njit(**_jit)
+def _merge_lobe_arrays(cat, a_cp, a_cq, a_n, a_t, a_pt, a_pb, a_eta, a_fp, b_cp, b_cq, b_n, b_t, b_pt, b_pb, b_eta,
+                       b_fp, cp, cq, nn, tt, pt, pb, eta, fp):
+    """:func:`_merge_points` read from and written to the Lobe arrays themselves (no records over
+    all points in between)."""
+    W = np.empty(3 * N_REC)
+    o = 2 * N_REC
+    for i in range(cp.shape[0]):
+        _load_record(W, 0, i, cat, a_cp, a_cq, a_n, a_t, a_pt, a_pb, a_eta, a_fp)
+        _load_record(W, N_REC, i, cat, b_cp, b_cq, b_n, b_t, b_pt, b_pb, b_eta, b_fp)
+        _combine(cat, W, 0, 1.0, N_REC, 1.0, o)
+        for c in range(3):
+            cp[i, c] = W[o + R_CPERP + c]
+            cq[i, c] = W[o + R_CPAR + c]
+            nn[i, c] = W[o + R_N + c]
+            tt[i, c] = W[o + R_T + c]
+        pt[i] = W[o + R_PT]
+        pb[i] = W[o + R_PB]
+        eta[i] = W[o + R_ETA]
+        fp[i] = W[o + R_FP]
+
+
+@numba.njit(**_jit)
+def _energy_lobe_arrays(cat, cp, cq, nn, tt, pt, pb, eta, fp, out):
+    W = np.empty(N_REC)
+    for i in range(out.shape[0]):
+        _load_record(W, 0, i, cat, cp, cq, nn, tt, pt, pb, eta, fp)
+        out[i] = _energy(cat, W, 0)
+
+
+_ZERO1 = np.zeros(1)
+
+
+def _lobe_arrays(lobe: Lobe, cat: str, P: int):
+    """The arrays of ``lobe`` broadcast to P points as float64 views (no copies), in the order
+    the compiled merge and energy take them; the fields its category does not use as zeros."""
+    b, f = np.broadcast_to, np.float64
+
+    def vec(x):
+        return b(np.asarray(x, f), (P, 3))
+
+    def sc(x, used):
+        return b(np.asarray(x, f), (P,)) if used else b(_ZERO1, (P,))
+
+    hl = cat in ("S", "R", "TS", "TR")
+    tr = cat in ("TS", "TR")
+    return (vec(lobe.cperp), vec(lobe.cpar), vec(lobe.normal), vec(lobe.tangent), sc(lobe.p_t, hl),
+            sc(lobe.p_b, cat in ("S", "R")), sc(lobe.eta, tr), sc(lobe.fresnel_p, tr))
+
+
 def _lobe_of_record(r, cat):
     lobe = Lobe(cperp=r[:, R_CPERP:R_CPERP + 3].copy(), cpar=r[:, R_CPAR:R_CPAR + 3].copy(),
                 normal=r[:, R_N:R_N + 3].copy(), tangent=r[:, R_T:R_T + 3].copy())
@@ -1319,9 +1406,16 @@ def _lobe_of_record(r, cat):
 def merge_lobes(a: Lobe, b: Lobe, cat: str, P: int) -> Lobe:
     """Merge two lobes of one category: colors add (total energy kept exactly),
     cones, normals, tangents and η blend weighted by energy (the collapse's merge, per point)."""
-    out = np.empty((P, N_REC))
-    _merge_points(_CAT_ID[cat], _records_of([a, b], cat, P), out)
-    return _lobe_of_record(out, cat)
+    cp, cq, nn, tt = (np.empty((P, 3)) for _ in range(4))
+    pt, pb, eta, fp = (np.empty(P) for _ in range(4))
+    _merge_lobe_arrays(_CAT_ID[cat], *_lobe_arrays(a, cat, P), *_lobe_arrays(b, cat, P), cp, cq, nn, tt, pt, pb, eta,
+                       fp)
+    lobe = Lobe(cperp=cp, cpar=cq, normal=nn, tangent=tt)
+    if cat in ("S", "R"):
+        lobe.p_t, lobe.p_b = pt, pb
+    elif cat in ("TS", "TR"):
+        lobe.p_t, lobe.eta, lobe.fresnel_p = pt, eta, fp
+    return lobe
 
 
 def lobe_energy(lobe: Lobe, cat: str) -> np.ndarray:
@@ -1329,7 +1423,7 @@ def lobe_energy(lobe: Lobe, cat: str) -> np.ndarray:
     P = _n_points(*(np.shape(x)[0] if np.ndim(x) > 1 or x is lobe.eta else 1
                     for x in (lobe.cperp, lobe.cpar, lobe.eta) if x is not None))
     out = np.empty(P)
-    _energy_points(_CAT_ID[cat], _records_of([lobe], cat, P), out)
+    _energy_lobe_arrays(_CAT_ID[cat], *_lobe_arrays(lobe, cat, P), out)
     return out
 
 
