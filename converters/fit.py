@@ -49,6 +49,17 @@ fitted Schlick pair, base_color = F0 / specular_weight, specular_color (the tint
 curve at μ = 1/7. Both targets add Kulla–Conty multiple scattering to metals; the fitted colors
 are divided by its share (:func:`_ms_scale`). The inverse maps apply the same relations backwards.
 
+*Metal diffuse share (OpenPBR).* A rough Smits metal is a highlight plus a Lambertian r = ρ²
+share in the metal's own color. OpenPBR holds that exactly as base_metalness m < 1 with
+base_color the metal's color and a dielectric share whose specular reflects nothing
+(specular_ior 1): (1 − m)·base_color is the Lambertian, m·specular_weight·base_color the
+highlight's F0. Where the tables say the pair fits better apart (the highlight's own residual ×
+its energy share, below the merged lobe + Lambertian residual; :func:`_lambert_apart_better`)
+and the weight stays ≤ ``APART_WEIGHT_MAX``, an uncoated metal point takes that form instead of
+merging the Lambertian into the metal lobe (:func:`_lambert_merge`); the albedo refit below
+then treats it as any partly metallic point. (Rough metals over the 200 random materials of the
+fidelity bench: median BSDF L1 ratio fitted / copy 0.60 → 0.51.)
+
 *OpenPBR albedo refit.* The closed form above matches each highlight's energy as a whole; the
 directional albedo over view cosines (grazing ones included) is what it leaves off: Smits' lobes
 are normalized to keep their albedo up to grazing, single-scattering GGX is not. So for OpenPBR,
@@ -1990,6 +2001,25 @@ def _lambert_merge(fb, L, g, f0, f90, lam):
 
 
 @_nb.njit(**_NJF)
+def _lambert_apart_better(fb, L, g, f0, f90, lam):
+    """Whether a fitted highlight (roughness ``g``, gain-applied ``f0``/``f90``) and a Lambertian
+    of color ``lam`` (at least APART_MIN_SHARE of the pair's energy) fit better as two target lobes (the highlight alone, the Lambertian held
+    exactly by a diffuse) than merged into one (:func:`_lambert_merge`): by the tables' residuals,
+    share·r(highlight alone) against r(merged), both relative to the pair's energy."""
+    el = _lum3(L, lam)
+    if not el > 1e-9:
+        return False
+    i, fi = _nb_cone_at(fb, _nb_cone_for_roughness(fb, g))
+    k = max(_nb_single_ij(fb, i, fi)[1], 1e-9)
+    eh = _lum3(L, _mean_color3(_div3(f0, k), _div3(f90, k)))
+    share = eh / (eh + el)
+    if share > 1.0 - APART_MIN_SHARE:
+        return False
+    r2 = _nb_lambert_ij(fb, i, fi, share)[2]
+    return share * _nb_lambert_residual_end(fb, i, fi, 1) < r2
+
+
+@_nb.njit(**_NJF)
 def _nb_preview_fit(fb, storm, L, a1, a2, Hp, Hq, Hc, He, Hi, Hf, order, Dp, Dq, single, out_dc, out_f0, out_s,
                     flags):
     """UsdPreviewSurface per point. ``single``: scratch (:func:`_hl_scratch`);
@@ -2157,6 +2187,12 @@ REFIT_RIDGE = 0.05
 REFIT_RIDGE_METAL = 1.5
 _REFIT_IORS = (1.3, 1.5, 1.8, 2.2, 3.0)
 _REFIT_WEIGHTS = (0.8, 1.0, 1.2)
+#: largest OpenPBR specular_weight the metal diffuse share may need (the refit's largest weight)
+APART_WEIGHT_MAX = 1.2
+#: least energy share of the Lambertian for it to be held apart: below it the uncoated metal's own
+#: albedo refit (three terms, ridge REFIT_RIDGE_METAL), which keeps a metal's grazing albedo better
+#: than the partly metallic one, wins (smooth metals, ρ ≲ 0.2: r = ρ² under 4 %)
+APART_MIN_SHARE = 0.05
 _KB82 = (1.0 / 7.0) * (6.0 / 7.0) ** 6
 
 
@@ -2264,7 +2300,7 @@ def _refit_metal(a, q, sn, eavg, sw, b, t, M, ridge):
 
 
 @_nb.njit(**_NJF)
-def _refit_mixed(a, q, sn, Ed, ET, cells, rough, eavg, m, tw, eta, sw, b, s, ridge):
+def _refit_mixed(a, q, sn, Ed, ET, cells, rough, eavg, m, tw, eta, sw, b, s, ridge, own_ior):
     """A partly metallic point's (specular_ior, specular_weight, base_color, specular_color)
     refitted to the source albedo ``a``: for each specular IOR and weight tried (in two stages: the
     fit's own IOR and _REFIT_IORS at the fit's weight, then _REFIT_WEIGHTS at the best of those
@@ -2272,7 +2308,8 @@ def _refit_mixed(a, q, sn, Ed, ET, cells, rough, eavg, m, tw, eta, sw, b, s, rid
     color s) of m·sw·[b(E − E₅) + E₅ − z·E₆ + fms(1 − E)] + (1 − m)[s·E_d + (1 − tw)·b·(1 − E_d)]
     (E_d the dielectric albedo at the IOR sw modulates; z, fms of the F82 tint, which is s, from
     the previous iterate, two iterations), GL-weighted, ridge toward the fit; the least residual
-    wins. Returns (residual, IOR, weight) and the colors in ``b``, ``s``."""
+    wins (``own_ior``: the fit's IOR only, for a metal's diffuse share whose dielectric specular
+    reflects nothing). Returns (residual, IOR, weight) and the colors in ``b``, ``s``."""
     nmu = a.shape[0]
     b0 = (b[0], b[1], b[2])
     s0 = (s[0], s[1], s[2])
@@ -2287,6 +2324,8 @@ def _refit_mixed(a, q, sn, Ed, ET, cells, rough, eavg, m, tw, eta, sw, b, s, rid
     cs = np.empty(3)
     # two stages: the IORs at the fit's own weight, then the weights at the best IOR
     for k in range(ni + 1 + nw):
+        if own_ior and k < ni:
+            continue
         if k <= ni:
             e = eta if k == ni else _REFIT_IORS[k]
             w = sw
@@ -2382,10 +2421,23 @@ def _nb_mx_fit(fb, ET, q, R, A, ii, L, model, Hp, Hq, Hc, He, Hi, Hf, order, Dp,
         else:
             m = min(max((_lum3(L, f0) / max(_lum3(L, f90), 1e-9) - 0.1) / 0.4, 0.0), 1.0)
         metal = m >= 0.5
+        # an OpenPBR metal has no diffuse, but base_metalness < 1 with a dielectric share whose
+        # specular reflects nothing (specular_ior 1) is one: a Smits metal's Lambertian r part (its
+        # color the metal's own, as in OpenPBR) is held there where that fits better than merging it
+        # into the metal lobe ("metal diffuse share", module docstring)
+        # (only where the metal share's specular_weight stays within the refit's range, ≤ 1.2: a
+        # highlight brighter than its own Fresnel allows (the scale cheats) merges as before)
+        apart = (model == 0 and metal and m >= 1 - 1e-9 and not coated[p] and not use_coat
+                 and transmission[p] <= 0.0 and _lambert_apart_better(fb, L, g, f0, f90, dq))
+        if apart:
+            hw = max(_max3(f90), _max3(f0))
+            m_est = 1.0 - min(_lum3(L, dq) / max(_lum3(L, _div3(f0, max(hw, 1e-9))), 1e-9), 0.95)
+            apart = hw <= APART_WEIGHT_MAX * m_est
         # a metal target has no diffuse: a metal-like highlight takes the Smits Lambertian part along
-        g, f0, f90, merged = _lambert_merge(fb, L, g, f0, f90, dq if metal else z)
-        if merged:
-            dq = z
+        if not apart:
+            g, f0, f90, merged = _lambert_merge(fb, L, g, f0, f90, dq if metal else z)
+            if merged:
+                dq = z
         # OpenPBR / Standard Surface metals add Kulla–Conty multiple scattering to the fitted
         # single-scattering lobe: take that energy back out of the Fresnel colors
         if metal:
@@ -2419,6 +2471,8 @@ def _nb_mx_fit(fb, ET, q, R, A, ii, L, model, Hp, Hq, Hc, He, Hi, Hf, order, Dp,
                        min(max(f0[2] / max(f90[2], 1e-9), 0.0), 1.0))
         diel_ratio = min(max(_lum3(L, f0) / max(_lum3(L, f90), 1e-9), 1e-4), 0.9)
         eta_d = mf._nb_f0_to_ior(0.04 if metal else diel_ratio)
+        if apart:
+            eta_d = 1.0001
         rough = min(max(g, 0.0), 1.0)
         # diffuse under the dielectric specular (albedo scaling 1 − w·E(μo)) and the coat
         _diel_nodes(ET, cells, rough, eta_d, E)
@@ -2451,6 +2505,11 @@ def _nb_mx_fit(fb, ET, q, R, A, ii, L, model, Hp, Hq, Hc, He, Hi, Hf, order, Dp,
                      min(max(want[1] / max(msw * (mf0[1] + (1 - mf0[1]) * _TB82), 1e-9), 0.0), 1.0),
                      min(max(want[2] / max(msw * (mf0[2] + (1 - mf0[2]) * _TB82), 1e-9), 0.0), 1.0))
             metal_color = mf0
+            if apart:
+                # the dielectric share 1 − m holds the Lambertian with the metal's base color:
+                # (1 − m)·base_color = the diffuse, m·specular_weight·base_color = F0
+                m = 1.0 - min(_lum3(L, diff) / max(_lum3(L, metal_color), 1e-9), 0.95)
+                diel_color = _clip3(_div3(diff, max(1.0 - m, 1e-6)), 0.0, 1.0)
         em = m * _lum3(L, _mean_color3(f0, f90))
         ed = (1 - m) * _lum3(L, diff)
         wm = em / max(em + ed, 1e-12)
@@ -2508,7 +2567,7 @@ def _nb_mx_fit(fb, ET, q, R, A, ii, L, model, Hp, Hq, Hc, He, Hi, Hf, order, Dp,
         out_s[p, 8] = s_ior if model == 0 else eta_d
         sw_out = 1.0
         if model == 0 and metal:
-            sw_out = max(max(_max3(f90), _max3(f0)), 0.0)
+            sw_out = max(max(_max3(f90), _max3(f0)), 0.0) / (m if apart else 1.0)
         if model == 0 and m > 1e-9 and cw == 0.0 and (m >= 1 - 1e-9 or not coated[p]):
             # the albedo refit (module docstring): OpenPBR's colors refitted to the source's albedo over
             # the view cosines (the closed form above matches the highlight's energy as a whole; the
@@ -2526,7 +2585,7 @@ def _nb_mx_fit(fb, ET, q, R, A, ii, L, model, Hp, Hq, Hc, He, Hi, Hf, order, Dp,
             else:
                 _, e_new, sw_out = _refit_mixed(a_p, q, nodes, _unmanaged(nodes[3]), ET, cells, rough, eavg, m,
                                                 min(max(transmission[p], 0.0), 0.999), s_ior, sw_out, bcol, scol,
-                                                ridges[0])
+                                                ridges[0], False)
                 out_s[p, 8] = e_new
             _put3(out_base, p, (bcol[0], bcol[1], bcol[2]))
             _put3(out_spec, p, (scol[0], scol[1], scol[2]))
