@@ -295,3 +295,129 @@ def test_resolution_out_of_range_is_a_one_line_error(tmp_path, capsys, res):
     _one_line_exit_2(capsys, ["bake", str(p), "-o", str(tmp_path / "o"), "--resolution", res, "--quiet"],
                      "--resolution")
     assert MAX_RESOLUTION == 16384
+
+
+# ---------------------------------------------------------------------------------------------- fit inputs
+
+def _random_stacks(P, seed=5):
+    """Stacks with per-point inputs: over and coat layers, masks with exact 0 and 1 regions,
+    transmission, thin coats, anisotropy."""
+    from usdsmits.model.layering import Layer, Stack
+    from usdsmits.model.params import SmitsParams
+
+    rng = np.random.default_rng(seed)
+
+    def params(**kw):
+        return SmitsParams(color=rng.uniform(0, 1, (P, 3)), roughness=rng.uniform(0, 1, P),
+                           metallic=rng.uniform(0, 1, P), **kw)
+
+    def mask():
+        a = rng.uniform(0, 1, P)
+        a[rng.uniform(size=P) < 0.2] = 0.0
+        a[rng.uniform(size=P) < 0.2] = 1.0
+        return a
+
+    return {
+        "over and coat": Stack([Layer(params()), Layer(params(), presence=mask()),
+                                Layer(params(transmission=rng.uniform(0, 1, P)), presence=mask(), mode="coat"),
+                                Layer(params(), presence=mask())]),
+        "coats": Stack([Layer(params(anisotropy=rng.uniform(-1, 1, P))),
+                        Layer(params(transmission=1.0), presence=mask(), mode="coat"),
+                        Layer(params(transmission=0.7, thin=True), presence=mask(), mode="coat")]),
+        "transmissive": Stack([Layer(params(transmission=rng.uniform(0, 1, P))), Layer(params(), presence=mask())]),
+    }
+
+
+def _fit_fields(src):
+    import dataclasses
+
+    from usdsmits.converters import fit
+
+    prev, _ = fit.smits_to_preview(src, exact=False)
+    opbr, _ = fit.smits_to_openpbr(src)
+    one, _ = fit.smits_to_single_layer(src, openpbr=opbr)
+    out = {}
+    for prefix, p in (("preview", prev), ("openpbr", opbr), ("smits", one.layers[0].params)):
+        for f in dataclasses.fields(p):
+            v = getattr(p, f.name)
+            if f.init and not isinstance(v, str):
+                out[f"{prefix}.{f.name}"] = np.asarray(v)
+    return out
+
+
+def test_front_face_collapse_gives_the_fits_the_same_lobes_and_results():
+    from usdsmits.converters import fit
+    from usdsmits.model import layout as LY
+
+    for name, stack in _random_stacks(600).items():
+        both = stack.collapse(dtype=np.float64)
+        front = stack.collapse(dtype=np.float64, faces="front")
+        want = sorted(s for s in both.lobes if s < LY.SLOTS_PER_FACE)
+        assert sorted(front.lobes) == want, name
+        assert len(want) < len(both.lobes), name       # the full collapse has back-face lobes to skip
+        for s in want:
+            for f in ("cperp", "cpar", "normal", "tangent", "p_t", "p_b", "eta", "fresnel_p"):
+                a, b = getattr(both.lobes[s], f), getattr(front.lobes[s], f)
+                assert (a is None) == (b is None), (name, s, f)
+                if a is not None:
+                    assert np.array_equal(a, b), (name, s, f)
+        full = _fit_fields(fit.prepare(stack, lobes=both))
+        fast = _fit_fields(fit.prepare(stack, lobes=front))
+        for k in full:
+            assert np.array_equal(full[k], fast[k]), (name, k)
+
+
+def test_compiled_lobe_merge_and_energy_equal_the_record_path():
+    from usdsmits.model import layering as L
+    from usdsmits.model import layout as LY
+
+    P = 500
+    lobes = _random_stacks(P)["over and coat"].collapse(dtype=np.float64).lobes
+    slots = {"D": (LY.DIFFUSE, LY.DIFFUSE), "S": LY.SPECULAR, "R": LY.REFLECTION}
+    for cat, (s0, s1) in slots.items():
+        a, b = L._expand(lobes[s0], P), lobes[s1]        # one per-point lobe, one as the collapse gives it
+        rec = np.empty((P, L.N_REC))
+        L._merge_points(L._CAT_ID[cat], L._records_of([a, b], cat, P), rec)
+        want = L._lobe_of_record(rec, cat)
+        got = L.merge_lobes(a, b, cat, P)
+        for f in ("cperp", "cpar", "normal", "tangent", "p_t", "p_b", "eta", "fresnel_p"):
+            x, y = getattr(want, f), getattr(got, f)
+            assert (x is None) == (y is None), (cat, f)
+            if x is not None:
+                assert np.array_equal(x, y), (cat, f)
+        e = np.empty(P)
+        L._energy_points(L._CAT_ID[cat], L._records_of([a], cat, P), e)
+        assert np.array_equal(e, L.lobe_energy(a, cat)), cat
+
+
+def test_texels_with_identical_inputs_are_fitted_once(monkeypatch):
+    from usdsmits.bake import products
+    from usdsmits.converters import fit
+
+    P = 400
+    stack = _random_stacks(P)["over and coat"]
+    # every point four times, shuffled: 1600 texels, 400 distinct inputs
+    rng = np.random.default_rng(2)
+    order = rng.permutation(np.repeat(np.arange(P), 4))
+    inputs = products._stack_inputs(stack, P)
+    assert {(o, n) for o, n, _a in inputs} >= {(1, "presence"), (2, "presence"), (3, "color")}
+    big = products._stack_rows(stack, P, inputs, order)
+    rep, inv = products._distinct_texels(products._stack_inputs(big, len(order)), len(order))
+    assert len(rep) == P
+    assert np.array_equal(order[rep][inv], order)              # every texel grouped with its own inputs
+    assert np.array_equal(np.sort(order[rep]), np.arange(P))
+    fitted = []
+    real = products._fit_stack
+    monkeypatch.setattr(products, "_fit_stack", lambda s, m: (fitted.append(m), real(s, m))[1])
+    got, _strings = products._fit_distinct(big, len(order))
+    assert fitted == [P]
+    want = _fit_fields(fit.prepare(stack, lobes=fit.collapsed(stack)))
+    for k, v in want.items():
+        g = got[k]
+        v = np.broadcast_to(v, (P,) + g.shape[1:])[order]
+        # a point's fit is its own (up to the float rounding of a batch's order of work)
+        np.testing.assert_allclose(g, v, rtol=1e-6, atol=1e-6, err_msg=k)
+    # all distinct: fitted as they are
+    fitted.clear()
+    got, _ = products._fit_distinct(stack, P)
+    assert fitted == [P]

@@ -497,8 +497,8 @@ class _Results:
 
 def _compute_tile(job: _Job, k, n, tracer_box, progress, results: _Results | None = None):
     """Bake tile ``k`` of ``n`` into its tile file (and, with ``results``, into those arrays)."""
-    from usdsmits.bake.products import (EVAL_BLOCK, Tracer, ao_product, fitted_albedo, material_products,
-                                        material_sources, start_lighting)
+    from usdsmits.bake.products import (DISTINCT_BLOCK, EVAL_BLOCK, Tracer, ao_product, fitted_albedo,
+                                        material_products, material_sources, start_lighting)
 
     a, b = _tile_range(job.total, k, n)
     s = job.settings
@@ -506,6 +506,9 @@ def _compute_tile(job: _Job, k, n, tracer_box, progress, results: _Results | Non
         tracer_box["sources"] = material_sources(job.scene, job.stage)
     sources = tracer_box["sources"]
     need_trace = "lighting" in s.products or "ao" in s.products
+    # traced blocks stay small (the paths' memory); a material-only block is the run of texels
+    # searched for identical inputs (each distinct one fitted once)
+    block = EVAL_BLOCK if need_trace else DISTINCT_BLOCK
     if need_trace and "tracer" not in tracer_box:
         tracer_box["tracer"] = Tracer(job.scene, job.stage, job.lights(), s.spp, s.max_depth, job.threads, s.seed)
     data = {}
@@ -527,8 +530,8 @@ def _compute_tile(job: _Job, k, n, tracer_box, progress, results: _Results | Non
                     dest[key] = np.zeros((hi - lo,) + tuple(tail), np.float32)
             return dest[key]
 
-        for c0 in range(lo, hi, EVAL_BLOCK):
-            c1 = min(hi, c0 + EVAL_BLOCK)
+        for c0 in range(lo, hi, block):
+            c1 = min(hi, c0 + block)
             sl = slice(c0 - off, c1 - off)
             tri = tex["triangle"][sl]
             if "lighting" in s.products:        # traced on the tracer's threads while the material is evaluated

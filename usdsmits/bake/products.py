@@ -74,6 +74,7 @@ from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
 
 from usdsmits.errors import SmitsError
@@ -84,7 +85,8 @@ __all__ = ["SUPERSAMPLE", "AO_DISTANCE", "PRODUCTS", "MaterialSource", "material
 SUPERSAMPLE = 2          # sub-texel grid (per axis) for the normal-map variance
 AO_DISTANCE = 0.1        # AO ray length, as a fraction of the scene bounds diagonal
 PRODUCTS = ("material", "lighting", "ao")
-EVAL_BLOCK = 32768       # texels evaluated at once (memory bound; results are pointwise)
+EVAL_BLOCK = 32768       # texels fitted at once (memory bound; results are pointwise)
+DISTINCT_BLOCK = 65536   # texels whose patterns are evaluated at once and searched for identical inputs
 TRACE_BATCH = 1 << 17    # paths traced at once by a lighting worker (results do not depend on it)
 RR_DEPTH = 3             # Russian roulette from the lighting paths' third segment on (see the module text)
 
@@ -310,37 +312,224 @@ def _fields(params, n, prefix, out, strings):
         out[f"{prefix}.{f.name}"] = a
 
 
+@numba.njit(cache=True, nogil=True)
+def _distinct_rows(bits, rep, inv):
+    """Rows of ``bits`` (N, C) uint64 that are equal bit for bit, grouped in one pass (open
+    addressing): ``rep[:u]`` the first row of each group in order of first appearance, ``inv[i]``
+    the group of row ``i``; returns ``u``."""
+    n, c = bits.shape
+    size = 16
+    while size < 2 * n:
+        size *= 2
+    mask = np.uint64(size - 1)
+    table = np.full(size, -1, np.int64)
+    u = 0
+    for i in range(n):
+        h = np.uint64(0xCBF29CE484222325)
+        for k in range(c):
+            h = (h ^ bits[i, k]) * np.uint64(0x100000001B3)
+            h = h ^ (h >> np.uint64(29))
+        h = (h ^ (h >> np.uint64(32))) * np.uint64(0xBF58476D1CE4E5B9)
+        h = h ^ (h >> np.uint64(31))
+        s = np.int64(h & mask)
+        while True:
+            g = table[s]
+            if g < 0:
+                table[s] = u
+                rep[u] = i
+                inv[i] = u
+                u += 1
+                break
+            r = rep[g]
+            same = True
+            for k in range(c):
+                if bits[r, k] != bits[i, k]:
+                    same = False
+                    break
+            if same:
+                inv[i] = g
+                break
+            s = np.int64((np.uint64(s) + np.uint64(1)) & mask)
+    return u
+
+
+def _per_point(value, n, tail):
+    """``value`` as an (n, *tail) array when it varies over the n points (not a broadcast
+    constant), else None."""
+    if value is None:
+        return None
+    a = np.asarray(value)
+    if a.ndim == 0 or a.shape == tail:
+        return None
+    b = np.broadcast_to(a, (n,) + tail)
+    return None if b.strides[0] == 0 else b
+
+
+def _stack_inputs(stack, n):
+    """Every input of ``stack`` that varies over its ``n`` points: ``(owner, name, (n, ...) array)``
+    with owner a layer index (``name`` a SmitsParams field, ``presence``, ``normal``, ``tangent`` or
+    ``diffuse_normal``) or -1 for the stack's own inputs."""
+    import dataclasses
+
+    from usdsmits.model.params import PARAM_SPECS
+
+    out = []
+    for q, layer in enumerate(stack.layers):
+        for spec in PARAM_SPECS:
+            a = _per_point(getattr(layer.params, spec.name), n, (3,) if spec.kind == "color" else ())
+            if a is not None:
+                out.append((q, spec.name, a))
+        for name, tail in (("presence", ()), ("normal", (3,)), ("tangent", (3,)), ("diffuse_normal", (3,))):
+            a = _per_point(getattr(layer, name), n, tail)
+            if a is not None:
+                out.append((q, name, a))
+    for name, tail in (("emissive_color", (3,)), ("opacity", ()), ("displacement", ())):
+        a = _per_point(getattr(stack, name), n, tail)
+        if a is not None:
+            out.append((-1, name, a))
+    del dataclasses
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _same_rows(a):
+    """Every row of ``a`` (N, C) float64 equal to the first, bit for bit (stops at the first
+    that is not)."""
+    n, c = a.shape
+    for i in range(1, n):
+        for k in range(c):
+            x, y = a[i, k], a[0, k]
+            if not (x == y and (x != 0.0 or math.copysign(1.0, x) == math.copysign(1.0, y))):
+                return False
+    return True
+
+
+#: Distinct inputs are fitted alone (gathered, fitted, scattered back) only when they are at most
+#: this share of the texels: the gather and the scatter of every output cost about a tenth of a
+#: fit per texel.
+DISTINCT_SHARE = 0.9
+
+
+def _distinct_texels(inputs, n):
+    """``(rep, inv)`` grouping the n texels whose stack inputs are identical bit for bit (``inputs``
+    from :func:`_stack_inputs`): fitting ``rep``'s texels and scattering with ``inv`` gives every
+    texel its own fit (the fits are pointwise).  None when nothing varies or the distinct inputs
+    are more than :data:`DISTINCT_SHARE` of the texels."""
+    if not inputs or n < 2:
+        return None
+    keyed = []
+    for _o, _name, a in inputs:
+        a2 = np.ascontiguousarray(a.reshape(n, -1), np.float64)
+        if not _same_rows(a2):          # a per-point array of one value (a frame) tells no texels apart
+            keyed.append(a2)
+    if not keyed:
+        return np.zeros(1, np.int64), np.zeros(n, np.int64)
+    bits = np.concatenate(keyed, axis=1).view(np.uint64)
+    rep = np.empty(n, np.int64)
+    inv = np.empty(n, np.int64)
+    u = _distinct_rows(bits, rep, inv)
+    if u > DISTINCT_SHARE * n:
+        return None
+    return rep[:u], inv
+
+
+def _stack_rows(stack, n, inputs, idx):
+    """The stack at the points ``idx`` (indices or a slice; its varying ``inputs`` gathered,
+    constants kept)."""
+    from usdsmits.model.layering import Layer, Stack
+
+    per = {}
+    for owner, name, a in inputs:
+        per.setdefault(owner, {})[name] = np.ascontiguousarray(a[idx])
+    layers = []
+    for q, layer in enumerate(stack.layers):
+        mine = per.get(q, {})
+        fields = {k: v for k, v in mine.items() if k not in ("presence", "normal", "tangent", "diffuse_normal")}
+        params = layer.params.replace(**fields) if fields else layer.params
+        layers.append(Layer(params, presence=mine.get("presence", layer.presence), mode=layer.mode,
+                            normal=mine.get("normal", layer.normal), tangent=mine.get("tangent", layer.tangent),
+                            diffuse_normal=mine.get("diffuse_normal", layer.diffuse_normal)))
+    own = per.get(-1, {})
+    return Stack(layers, emissive_color=own.get("emissive_color", stack.emissive_color),
+                 opacity=own.get("opacity", stack.opacity), opacity_threshold=stack.opacity_threshold,
+                 displacement=own.get("displacement", stack.displacement))
+
+
+def _fit_stack(stack, m):
+    """The three fits of a stack over ``m`` points: ``(arrays, strings)`` over the m points."""
+    from usdsmits.converters import fit
+
+    # one collapse, and the lobes' descriptors and the stack's scalars made once, for all three fits;
+    # the fits read the front face's lobes only, so the back face is not collapsed (the same
+    # front lobes, bit for bit: tests/test_bake_more.py)
+    src = fit.prepare(stack, lobes=stack.collapse(dtype=np.float64, faces="front"))
+    prev, _ = fit.smits_to_preview(src, exact=False)
+    opbr, _ = fit.smits_to_openpbr(src)
+    smits, _ = fit.smits_to_single_layer(src, openpbr=opbr)
+    part: dict[str, np.ndarray] = {}
+    sparts: dict[str, str] = {}
+    _fields(prev, m, "preview", part, sparts)
+    _fields(opbr, m, "openpbr", part, sparts)
+    _fields(smits.layers[0].params, m, "smits", part, sparts)
+    part["smits_surface.emissive_color"] = _bcast(smits.emissive_color, m, (3,))
+    part["smits_surface.opacity"] = _bcast(smits.opacity, m)
+    return part, sparts
+
+
+def _merge_strings(strings, new):
+    for k, v in new.items():
+        if k == "preview.opacity_mode" and strings.get(k) == "presence":
+            continue
+        strings[k] = v
+
+
+def _fit_distinct(stack, m):
+    """:func:`_fit_stack` of an evaluated stack over ``m`` texels, each distinct input fitted once
+    (constant regions of the masks give many texels the same inputs) in runs of at most
+    EVAL_BLOCK distinct texels, the results scattered back to every texel."""
+    inputs = _stack_inputs(stack, m)
+    groups = _distinct_texels(inputs, m)
+    if groups is None and m <= EVAL_BLOCK:
+        return _fit_stack(stack, m)
+    rep, inv = groups if groups is not None else (None, None)
+    u = m if rep is None else len(rep)
+    out: dict[str, np.ndarray] = {}
+    strings: dict[str, str] = {}
+    for u0 in range(0, u, EVAL_BLOCK):
+        u1 = min(u, u0 + EVAL_BLOCK)
+        idx = slice(u0, u1) if rep is None else rep[u0:u1]      # runs of texels as they are: views
+        part, sparts = _fit_stack(_stack_rows(stack, m, inputs, idx), u1 - u0)
+        for k, v in part.items():
+            if k not in out:
+                out[k] = np.empty((u,) + v.shape[1:], np.float64)
+            out[k][u0:u1] = v
+        _merge_strings(strings, sparts)
+    if inv is not None:
+        out = {k: np.take(v, inv, axis=0) for k, v in out.items()}
+    return out, strings
+
+
 def material_products(sources, material_index, st, position, width, height, supersample=SUPERSAMPLE):
     """Per-texel fitted outputs of a run of texels of one mesh (all arrays over the N texels).
 
     Returns ``(arrays, strings)``: ``arrays`` keys ``preview.<field>``, ``openpbr.<field>``,
     ``smits.<SmitsParams field>``, ``smits_surface.emissive_color|opacity``, ``normal`` (tangent
     space, unit), ``sigma2``; ``strings`` the token fields (``preview.opacity_mode``).
-    """
-    from usdsmits.converters import fit
 
+    The patterns are evaluated in runs of :data:`DISTINCT_BLOCK` texels; within a run, texels whose
+    evaluated inputs are identical (bit for bit) are fitted once (:func:`_fit_distinct`).
+    """
     n = len(st)
     arrays: dict[str, np.ndarray] = {}
     strings: dict[str, str] = {}
     mats = np.where(material_index < 0, len(sources) - 1, material_index)
     for mi in np.unique(mats):
         sel_all = np.flatnonzero(mats == mi)
-        for b0 in range(0, len(sel_all), EVAL_BLOCK):
-            sel = sel_all[b0:b0 + EVAL_BLOCK]
+        for b0 in range(0, len(sel_all), DISTINCT_BLOCK):
+            sel = sel_all[b0:b0 + DISTINCT_BLOCK]
             stack, normal, sigma2 = _material_block(sources[mi], st[sel], position[sel], width, height, supersample)
             m = len(sel)
-            # one collapse, and the lobes' descriptors and the stack's scalars made once, for all three fits
-            src = fit.prepare(stack, lobes=fit.collapsed(stack))
-            prev, _ = fit.smits_to_preview(src, exact=False)
-            opbr, _ = fit.smits_to_openpbr(src)
-            smits, _ = fit.smits_to_single_layer(src, openpbr=opbr)
-            part: dict[str, np.ndarray] = {}
-            sparts: dict[str, str] = {}
-            _fields(prev, m, "preview", part, sparts)
-            _fields(opbr, m, "openpbr", part, sparts)
-            _fields(smits.layers[0].params, m, "smits", part, sparts)
-            part["smits_surface.emissive_color"] = _bcast(smits.emissive_color, m, (3,))
-            part["smits_surface.opacity"] = _bcast(smits.opacity, m)
+            part, sparts = _fit_distinct(stack, m)
             part["normal"] = normal
             part["sigma2"] = sigma2
             whole = m == n          # one material over the run (sel is 0..n-1): the block's arrays as they are
@@ -351,10 +540,7 @@ def material_products(sources, material_index, st, position, width, height, supe
                 if k not in arrays:
                     arrays[k] = np.zeros((n,) + v.shape[1:], np.float64)
                 arrays[k][sel] = v
-            for k, v in sparts.items():
-                if k == "preview.opacity_mode" and strings.get(k) == "presence":
-                    continue
-                strings[k] = v
+            _merge_strings(strings, sparts)
     return arrays, strings
 
 
@@ -534,6 +720,20 @@ def _direct_light(tracer: Tracer, integ, first_texel, a, b, org, nrm, out, ws):
     _wf.direct_sum(contrib, q_of[:k], vis, i64(a), i64(b), i64(spp), i64(nl), out)
 
 
+def _batches(n, per, threads):
+    """Runs of ``n`` texels for the lighting workers: ``per`` texels each, and the block's last
+    ``threads`` batches' worth in quarter batches, so that the workers finish a block together
+    (its caller waits for the slowest before the next block starts)."""
+    small = max(1, per // 4)
+    out = []
+    a = 0
+    while a < n:
+        b = min(n, a + (per if n - a > threads * per else small))
+        out.append((a, b))
+        a = b
+    return out
+
+
 def lighting_product(tracer: Tracer, first_texel, position, normal, tangent, triangle, albedo, progress=None):
     """Per-texel view-independent outgoing radiance (N, 3) and the mean incoming radiance (N, 3)."""
     return start_lighting(tracer, first_texel, position, normal, tangent, triangle, progress)(albedo)
@@ -560,8 +760,7 @@ def start_lighting(tracer: Tracer, first_texel, position, normal, tangent, trian
     integ = tracer.integrator(cam, total_pixels)
     # in batches of whole texels: the direct light (every light, one sample each per spp), then
     # the indirect light (the integrator through the texel camera)
-    per = max(1, TRACE_BATCH // spp)
-    batches = [(a, min(n, a + per)) for a in range(0, n, per)]
+    batches = _batches(n, max(1, TRACE_BATCH // spp), tracer.threads)
     direct = np.zeros((n, 3))
     indirect = np.zeros((n, 3))
 
