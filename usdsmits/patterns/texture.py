@@ -362,9 +362,9 @@ class UVTexture:
                 raise SmitsError(f"UVTexture.evaluate: st must have shape ({points.n}, 2), got {st.shape}")
             if not np.all(np.isfinite(st)):
                 raise SmitsError("UVTexture.evaluate: st has non-finite values")
-        out = np.tile(self.fallback, (points.n, 1))
         if not self.file:
-            return out
+            return np.tile(self.fallback, (points.n, 1))
+        out = None          # the fallback where no image answers (made only when some point needs it)
         groups = self._groups(st)
         if UDIM_TOKEN in self.file and not any(os.path.isfile(g[0]) for g in groups) \
                 and not _udim_tiles(self.file):
@@ -391,8 +391,10 @@ class UVTexture:
             if idx is None:
                 out = vals
             else:
+                if out is None:
+                    out = np.tile(self.fallback, (points.n, 1))
                 out[idx] = vals
-        return out
+        return np.tile(self.fallback, (points.n, 1)) if out is None else out
 
     def outputs(self, points: ShadingPoints, st=None, *, fast: bool = False) -> dict:
         """All outputs: r, g, b, a (N,), rgb (N,3) and rgba (N,4)."""
