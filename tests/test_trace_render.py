@@ -517,6 +517,37 @@ def test_fast_path_with_textured_and_cutout_materials_matches_the_general_path(t
         assert not np.array_equal(integ.render().aovs["beauty"], out[0]["beauty"])
 
 
+def test_textured_hits_seeing_the_front_take_a_front_only_collapse_and_the_same_image(tmp_path, monkeypatch):
+    """Hits of a textured network that surely see the front face are shaded from a front-only
+    collapse, the others (here the inside of a cut-out ball, seen through its holes) from both
+    faces; the image equals the one shaded from both faces everywhere, bit for bit."""
+    from usdsmits.trace.lights import DistantLight
+
+    stage = _sphere_on_plane(tmp_path)
+    scene = load_usd_scene(stage)
+    shaders = _ball_material(scene, _MATERIALS["textured cutout"]())
+    lights = [_sky(), DistantLight([2.0, 1.8, 1.5], [0.4, 0.8, 0.3], angle_deg=12.0)]
+    cam = Camera((0.3, 1.4, 3.0), [(1, 0, 0), (0, 0.92, -0.39), (0, 0.39, 0.92)], tan_half_x=0.5)
+    settings = dict(width=12, height=10, spp=8, max_depth=4, rr_depth=2)
+    parts = Integrator._face_parts
+    seen = []
+
+    def recorded(self, ws, mi, sel, ng, wo):
+        out = parts(self, ws, mi, sel, ng, wo)
+        if not self.shaders[mi].constant:
+            seen.extend(faces for _, faces in out)
+        return out
+
+    monkeypatch.setattr(Integrator, "_face_parts", recorded)
+    split = Integrator(scene, lights, shaders, cam, RenderSettings(**settings)).render().aovs
+    assert "front" in seen and "both" in seen
+    monkeypatch.setattr(Integrator, "_face_parts", lambda self, ws, mi, sel, ng, wo: ((sel, "both"),))
+    both = Integrator(scene, lights, shaders, cam, RenderSettings(**settings)).render().aovs
+    for k in split:
+        np.testing.assert_array_equal(split[k], both[k], err_msg=k)
+    assert split["beauty"].max() > 0
+
+
 def _layers_stage(path, heights):
     """Horizontal quads [-1, 1]² at ``heights`` (y), normals +Y, st over [0, 1]²."""
     stage = Usd.Stage.CreateNew(str(path))

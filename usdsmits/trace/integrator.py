@@ -164,6 +164,25 @@ def _fill_frames(F0, frame_rows, F, n, t, b, ng):
                     F[fr + off + c, i] = lx * t[i, c] + ly * b[i, c] + lz * n[i, c]
 
 
+#: How far from the horizon (cosine of wo with the face normal) a hit must be for
+#: :func:`_front_hits` to call it front-facing: the kernels decide the face in float32
+#: (``F[:3] . wo``), which differs from the float64 product by < 1e-6.
+FRONT_MARGIN = 1e-5
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _front_hits(sel, ng, wo, front):
+    """``front[i]``: whether hit ``sel[i]`` surely sees the front face of its lobe set (``ng .
+    wo > FRONT_MARGIN``, ``ng`` (m, 3) the face normals, ``wo`` (3, m)); returns how many do."""
+    k = 0
+    for i in range(sel.size):
+        j = sel[i]
+        c = ng[j, 0] * np.float64(wo[0, j]) + ng[j, 1] * np.float64(wo[1, j]) + ng[j, 2] * np.float64(wo[2, j])
+        front[i] = c > FRONT_MARGIN
+        k += 1 if c > FRONT_MARGIN else 0
+    return k
+
+
 # ----------------------------------------------------------------------------------------------
 # materials
 
@@ -288,10 +307,12 @@ class MaterialShader:
         pr = np.broadcast_to(_presence(np.asarray(op, np.float64).reshape(-1), float(thr)), (m,))
         return None if np.all(pr >= 1.0) else np.ascontiguousarray(pr)
 
-    def shade(self, g, idx, ws=None) -> _Shade:
+    def shade(self, g, idx, ws=None, faces="both") -> _Shade:
         """Lobe sets at hits ``idx`` of the geometry dict ``g`` (position, normal, ng, tangent,
         bitangent, st); ``idx`` None: all of them.  ``ws``: a workspace (``get(name, shape,
-        dtype)``) for the field array of a constant material."""
+        dtype)``) for the field array of a constant material.  ``faces="front"``: a textured
+        network's collapse keeps the front face only (``Stack.collapse(faces="front")``: the same
+        front lobes for half the work), for hits that all see the front face (:func:`_front_hits`)."""
         if idx is None:
             m = g["normal"].shape[0]
             n, t, b, ng = g["normal"], g["tangent"], g["bitangent"], g["ng"]
@@ -307,7 +328,7 @@ class MaterialShader:
             return _Shade(_per_point((F, self.slot_row, self.slot_frame) + self.tables), em, pr)
         pts = self._points(g, idx)
         stack = self._run(lambda: self.compiled.evaluate(pts, fast=True))
-        lobes = stack.collapse(normal=n, tangent=t, face_normal=ng)
+        lobes = stack.collapse(normal=n, tangent=t, face_normal=ng, faces=faces)
         em = np.broadcast_to(np.asarray(lobes.emission, np.float64).reshape(-1, 3), (m, 3))
         em = em if np.any(em > 0) else None
         pr = np.broadcast_to(_presence(np.asarray(stack.opacity).reshape(-1), float(stack.opacity_threshold)), (m,))
@@ -634,7 +655,9 @@ class Integrator:
 
     # -- one batch of whole pixels
     def trace_batch(self, p0, p1):
-        """Trace the paths of pixels ``p0 .. p1 - 1``: (per-pixel AOV values, counters)."""
+        """Trace the paths of pixels ``p0 .. p1 - 1``: (per-pixel AOV values, counters).  With one
+        sample per pixel the values are this thread's workspace arrays: use them before its next
+        batch."""
         if self.path == "general":
             return self._trace_batch_general(p0, p1)
         return self._trace_batch_fast(p0, p1)
@@ -871,10 +894,18 @@ class Integrator:
             groups = [(int(mat[0]), None)] if single else self._groups(mat)
             cnt = 0
             for mi, sel in groups:
-                cnt = self._shade_group(ws, mi, sel, seg, dim, last, rows, g, wo, slot, pid, beta, film, nxt, cnt, c)
+                for part, faces in self._face_parts(ws, mi, sel, ng, wo):
+                    cnt = self._shade_group(ws, mi, part, seg, dim, last, rows, g, wo, slot, pid, beta, film, nxt, cnt,
+                                            c, faces)
             if last:
                 break
             slot, o, d, beta, pdf_prev, p_prev = (a[:cnt] for a in nxt)
+        if spp == 1:
+            # a path per pixel (the bake's texel camera): its sums are the pixel values, handed out
+            # as this thread's workspace arrays (valid until its next batch; the callers copy or
+            # reduce them at once) -- no means pass and no fresh arrays to page-fault in
+            values = dict(beauty=radiance, alpha=alpha, albedo=albedo, normal=normal, depth=depth)
+            return values, c
         beauty = np.empty((npix, 3))
         o_alpha = np.empty(npix)
         o_albedo = np.empty((npix, 3))
@@ -969,10 +1000,29 @@ class Integrator:
             wi[sel], le[sel], dist[sel], lpdf[sel] = w_, l_, d_, p_
             delta[sel] = lt.is_delta
 
-    def _shade_group(self, ws, mi, sel, seg, dim, last, rows, g, wo, slot, pid, beta, film, nxt, cnt, c):
+    def _face_parts(self, ws, mi, sel, ng, wo):
+        """The hits ``sel`` of material ``mi`` (None: all) as (selection, faces) parts to shade:
+        a textured network's hits that surely see the front face (:func:`_front_hits`) take a
+        front-only collapse, the others (back, grazing) both faces; a constant material's hits are
+        one part.  Each path's numbers do not depend on the parts (nor on their order)."""
+        sh = self.shaders[mi]
+        if sh.constant:
+            return ((sel, "both"),)
+        m = ng.shape[0] if sel is None else sel.size
+        front = ws.get("front", m, np.bool_)
+        k = _front_hits(np.arange(m, dtype=np.int64) if sel is None else sel, ng, wo, front)
+        if k == m:
+            return ((sel, "front"),)
+        if k == 0:
+            return ((sel, "both"),)
+        idx = np.arange(m, dtype=np.int64) if sel is None else sel
+        return ((idx[front], "front"), (idx[~front], "both"))
+
+    def _shade_group(self, ws, mi, sel, seg, dim, last, rows, g, wo, slot, pid, beta, film, nxt, cnt, c,
+                     faces="both"):
         """Emission, next-event estimation and the BSDF sample at the hits ``rows[sel]`` of material
         ``mi`` (``sel`` None: all); appends the continuing paths to ``nxt`` from ``cnt`` on and
-        returns the new count."""
+        returns the new count.  ``faces``: see :meth:`MaterialShader.shade`."""
         s = self.s
         radiance, alpha, albedo, normal, depth = film
         sh = self.shaders[mi]
@@ -985,7 +1035,7 @@ class Integrator:
         m = act.size
         if last and not sh.has_emission:
             return cnt
-        sd = sh.shade(g, None, ws=ws)
+        sd = sh.shade(g, None, ws=ws, faces=faces)
         if sd.emission is not None:
             _wf.add_emission(act, slot, beta, np.ascontiguousarray(np.broadcast_to(sd.emission, (m, 3)), np.float64),
                              radiance)
