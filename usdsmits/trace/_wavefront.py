@@ -1006,8 +1006,19 @@ def direct_rays(first, i0, i1, spp, org, nrm, kinds, par, blob, ext_wi, ext_le, 
         tid = np.uint64(first + i)
         for l in range(nl):
             kind = kinds[l]
+            below = False
+            if kind == L_DISTANT_CONE:
+                # the whole cone below the texel's horizon (with a margin for the rounding of the
+                # samples): every sample's cosine is negative, its contribution 0
+                sin_max = math.sqrt(max(0.0, 1.0 - par[l, 6] * par[l, 6]))
+                below = par[l, 3] * nrm[i, 0] + par[l, 4] * nrm[i, 1] + par[l, 5] * nrm[i, 2] < -sin_max - 1e-6
             for s in range(spp):
                 q = ((i - i0) * spp + s) * nl + l
+                if below:
+                    contrib[q, 0] = 0.0
+                    contrib[q, 1] = 0.0
+                    contrib[q, 2] = 0.0
+                    continue
                 if kind == L_EXTERNAL:
                     wx = ext_wi[q, 0]
                     wy = ext_wi[q, 1]
