@@ -409,7 +409,21 @@ def test_texels_with_identical_inputs_are_fitted_once(monkeypatch):
     fitted = []
     real = products._fit_stack
     monkeypatch.setattr(products, "_fit_stack", lambda s, m: (fitted.append(m), real(s, m))[1])
-    got, _strings = products._fit_distinct(big, len(order))
+
+    def fit_all(stack, m):
+        got = {}
+
+        def put(key, v, rows, inv):
+            if key not in got:
+                got[key] = np.full((m,) + v.shape[1:], np.nan)
+            if inv is None:
+                got[key][rows] = v
+            else:
+                products.scatter_rows(v.reshape(len(v), -1), inv, got[key].reshape(m, -1))
+        products._fit_distinct(stack, m, put)
+        return got
+
+    got = fit_all(big, len(order))
     assert fitted == [P]
     want = _fit_fields(fit.prepare(stack, lobes=fit.collapsed(stack)))
     for k, v in want.items():
@@ -419,5 +433,7 @@ def test_texels_with_identical_inputs_are_fitted_once(monkeypatch):
         np.testing.assert_allclose(g, v, rtol=1e-6, atol=1e-6, err_msg=k)
     # all distinct: fitted as they are
     fitted.clear()
-    got, _ = products._fit_distinct(stack, P)
+    got = fit_all(stack, P)
     assert fitted == [P]
+    for k, v in want.items():
+        assert np.array_equal(got[k], np.broadcast_to(v, got[k].shape)), k

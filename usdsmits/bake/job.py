@@ -498,7 +498,7 @@ class _Results:
 def _compute_tile(job: _Job, k, n, tracer_box, progress, results: _Results | None = None):
     """Bake tile ``k`` of ``n`` into its tile file (and, with ``results``, into those arrays)."""
     from usdsmits.bake.products import (DISTINCT_BLOCK, EVAL_BLOCK, Tracer, ao_product, fitted_albedo,
-                                        material_products, material_sources, start_lighting)
+                                        material_products, material_sources, scatter_rows, start_lighting)
 
     a, b = _tile_range(job.total, k, n)
     s = job.settings
@@ -537,8 +537,23 @@ def _compute_tile(job: _Job, k, n, tracer_box, progress, results: _Results | Non
             if "lighting" in s.products:        # traced on the tracer's threads while the material is evaluated
                 lighting = start_lighting(tracer_box["tracer"], c0, tex["position"][sl], tex["normal"][sl],
                                           tex["tangent"][sl], tri)
+            sink = None
+            if "lighting" not in s.products:          # the fitted values straight into the tile's float32 rows
+                def sink(key, where, v, inv, c0=c0):
+                    v = np.asarray(v)
+                    dst = rows(key, v.shape[1:])
+                    if isinstance(where, slice):
+                        where = slice(c0 - lo + where.start, c0 - lo + where.stop)
+                    else:
+                        where = c0 - lo + where
+                    if inv is None:
+                        dst[where] = v
+                    elif isinstance(where, slice):
+                        scatter_rows(v.reshape(v.shape[0], -1), inv, dst[where].reshape(len(inv), -1))
+                    else:
+                        dst[where] = np.take(v, inv, axis=0)
             arrays, strs = material_products(sources, job.scene.material[tri], tex["st"][sl], tex["position"][sl],
-                                             r.width, r.height, s.supersample)
+                                             r.width, r.height, s.supersample, sink=sink)
             if "lighting" in s.products:
                 arrays["lighting"], arrays["radiance"] = lighting(fitted_albedo(arrays))
             if "ao" in s.products:

@@ -369,8 +369,6 @@ def _stack_inputs(stack, n):
     """Every input of ``stack`` that varies over its ``n`` points: ``(owner, name, (n, ...) array)``
     with owner a layer index (``name`` a SmitsParams field, ``presence``, ``normal``, ``tangent`` or
     ``diffuse_normal``) or -1 for the stack's own inputs."""
-    import dataclasses
-
     from usdsmits.model.params import PARAM_SPECS
 
     out = []
@@ -387,7 +385,6 @@ def _stack_inputs(stack, n):
         a = _per_point(getattr(stack, name), n, tail)
         if a is not None:
             out.append((-1, name, a))
-    del dataclasses
     return out
 
 
@@ -483,38 +480,61 @@ def _merge_strings(strings, new):
         strings[k] = v
 
 
-def _fit_distinct(stack, m):
+def _fit_distinct(stack, m, put):
     """:func:`_fit_stack` of an evaluated stack over ``m`` texels, each distinct input fitted once
     (constant regions of the masks give many texels the same inputs) in runs of at most
-    EVAL_BLOCK distinct texels, the results scattered back to every texel."""
+    EVAL_BLOCK distinct texels; returns the strings.  The values go to ``put(key, values, rows,
+    inv)``: ``values`` of the texels ``rows`` (a slice of the m) as they are, or with ``inv`` (then
+    ``rows`` is None) the distinct texels' values, texel ``i`` taking row ``inv[i]``."""
     inputs = _stack_inputs(stack, m)
     groups = _distinct_texels(inputs, m)
+    strings: dict[str, str] = {}
     if groups is None and m <= EVAL_BLOCK:
-        return _fit_stack(stack, m)
+        part, strings = _fit_stack(stack, m)
+        for k, v in part.items():
+            put(k, v, slice(0, m), None)
+        return strings
     rep, inv = groups if groups is not None else (None, None)
     u = m if rep is None else len(rep)
     out: dict[str, np.ndarray] = {}
-    strings: dict[str, str] = {}
     for u0 in range(0, u, EVAL_BLOCK):
         u1 = min(u, u0 + EVAL_BLOCK)
         idx = slice(u0, u1) if rep is None else rep[u0:u1]      # runs of texels as they are: views
         part, sparts = _fit_stack(_stack_rows(stack, m, inputs, idx), u1 - u0)
         for k, v in part.items():
+            if rep is None:
+                put(k, v, slice(u0, u1), None)
+                continue
             if k not in out:
                 out[k] = np.empty((u,) + v.shape[1:], np.float64)
             out[k][u0:u1] = v
         _merge_strings(strings, sparts)
-    if inv is not None:
-        out = {k: np.take(v, inv, axis=0) for k, v in out.items()}
-    return out, strings
+    for k, v in out.items():
+        put(k, v, None, inv)
+    return strings
 
 
-def material_products(sources, material_index, st, position, width, height, supersample=SUPERSAMPLE):
+@numba.njit(cache=True, nogil=True)
+def scatter_rows(values, inv, out):
+    """``out[i] = values[inv[i]]`` for (U, C) float64 ``values`` into (N, C) ``out`` (any float
+    dtype: one rounding, as numpy's assignment)."""
+    for i in range(out.shape[0]):
+        r = inv[i]
+        for c in range(out.shape[1]):
+            out[i, c] = values[r, c]
+
+
+def material_products(sources, material_index, st, position, width, height, supersample=SUPERSAMPLE, sink=None):
     """Per-texel fitted outputs of a run of texels of one mesh (all arrays over the N texels).
 
     Returns ``(arrays, strings)``: ``arrays`` keys ``preview.<field>``, ``openpbr.<field>``,
     ``smits.<SmitsParams field>``, ``smits_surface.emissive_color|opacity``, ``normal`` (tangent
     space, unit), ``sigma2``; ``strings`` the token fields (``preview.opacity_mode``).
+
+    With ``sink(key, rows, values, inv)`` the values go there instead (``arrays`` is empty): the
+    run's texels ``rows`` (a slice or indices) take ``values`` row by row, or with ``inv`` row
+    ``inv[i]`` (:func:`scatter_rows`), so a caller that keeps them in its own (float32) arrays
+    writes every value once.
 
     The patterns are evaluated in runs of :data:`DISTINCT_BLOCK` texels; within a run, texels whose
     evaluated inputs are identical (bit for bit) are fitted once (:func:`_fit_distinct`).
@@ -522,25 +542,34 @@ def material_products(sources, material_index, st, position, width, height, supe
     n = len(st)
     arrays: dict[str, np.ndarray] = {}
     strings: dict[str, str] = {}
+    if sink is None:
+        def sink(key, rows, v, inv):
+            if inv is None and isinstance(rows, slice) and rows == slice(0, n) and key not in arrays:
+                arrays[key] = v             # the whole run in one piece: the array as it is
+                return
+            if key not in arrays:
+                arrays[key] = np.zeros((n,) + v.shape[1:], np.float64)
+            arrays[key][rows] = v if inv is None else np.take(v, inv, axis=0)
     mats = np.where(material_index < 0, len(sources) - 1, material_index)
     for mi in np.unique(mats):
         sel_all = np.flatnonzero(mats == mi)
         for b0 in range(0, len(sel_all), DISTINCT_BLOCK):
             sel = sel_all[b0:b0 + DISTINCT_BLOCK]
-            stack, normal, sigma2 = _material_block(sources[mi], st[sel], position[sel], width, height, supersample)
             m = len(sel)
-            part, sparts = _fit_distinct(stack, m)
-            part["normal"] = normal
-            part["sigma2"] = sigma2
-            whole = m == n          # one material over the run (sel is 0..n-1): the block's arrays as they are
-            for k, v in part.items():
-                if whole:
-                    arrays[k] = v
-                    continue
-                if k not in arrays:
-                    arrays[k] = np.zeros((n,) + v.shape[1:], np.float64)
-                arrays[k][sel] = v
-            _merge_strings(strings, sparts)
+            run = slice(int(sel[0]), int(sel[0]) + m) if sel[-1] - sel[0] == m - 1 else sel   # contiguous: a slice
+
+            def put(key, v, rows, inv, run=run):
+                if inv is not None:
+                    sink(key, run, v, inv)
+                elif isinstance(run, slice):
+                    sink(key, slice(run.start + rows.start, run.start + rows.stop), v, None)
+                else:
+                    sink(key, run[rows], v, None)
+
+            stack, normal, sigma2 = _material_block(sources[mi], st[sel], position[sel], width, height, supersample)
+            _merge_strings(strings, _fit_distinct(stack, m, put))
+            put("normal", normal, slice(0, m), None)
+            put("sigma2", sigma2, slice(0, m), None)
     return arrays, strings
 
 
