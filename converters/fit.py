@@ -768,6 +768,15 @@ class _BatchGrid:
         self.A32 = np.ascontiguousarray(A, dtype=np.float32)
         self.A_sum = A.sum(2)
         self.n_pix = P
+        # the operator by blocks of pixels between the same two view-cosine rings: a pixel reads
+        # only those rings' columns, so each block is a dense (3, its columns, its pixels) matrix
+        # (a quarter of A's entries for 8 rings; the render is the same sums without the zeros)
+        blocks = []
+        for ring in np.unique(i):
+            px_ = np.flatnonzero(i == ring)
+            rows = np.flatnonzero(np.any(A[:, :, px_] != 0.0, axis=(0, 2)))
+            blocks.append((rows, np.ascontiguousarray(self.A32[:, rows][:, :, px_])))
+        self.blocks = blocks
 
 
 @lru_cache(maxsize=4)
@@ -1004,8 +1013,13 @@ def _figures(fs, ft, G, render):
     if render:
         # mean of the source render: one vector; the difference render: float32 matrix products
         mean_a = sum(fs[:, :, c] @ G.A_sum[c] for c in range(3)) / (3 * G.n_pix)
-        d32 = d.astype(np.float32)
-        sq = sum(np.sum((d32[:, :, c] @ G.A32[c]) ** 2, axis=1, dtype=np.float64) for c in range(3))
+        # (per channel contiguous, by the operator's ring blocks: see _BatchGrid._sphere)
+        d32 = np.ascontiguousarray(d.transpose(2, 0, 1), dtype=np.float32)
+        sq = np.zeros(n)
+        for rows, blk in G.blocks:
+            for c in range(3):
+                r = d32[c][:, rows] @ blk[c]
+                sq += np.einsum("ij,ij->i", r, r, dtype=np.float64)
         sph = np.sqrt(sq / (3 * G.n_pix)) / np.maximum(mean_a, 1e-9)
     return dict(albedo_rmse=alb, bsdf_rel_l1=l1, sphere_rmse=sph)
 
@@ -2300,7 +2314,7 @@ def _refit_metal(a, q, sn, eavg, sw, b, t, M, ridge):
 
 
 @_nb.njit(**_NJF)
-def _refit_mixed(a, q, sn, Ed, ET, cells, rough, eavg, m, tw, eta, sw, b, s, ridge, own_ior):
+def _refit_mixed(a, q, sn, Ed, ET, cells, rough, eavg, m, tw, eta, sw, b, s, ridge):
     """A partly metallic point's (specular_ior, specular_weight, base_color, specular_color)
     refitted to the source albedo ``a``: for each specular IOR and weight tried (in two stages: the
     fit's own IOR and _REFIT_IORS at the fit's weight, then _REFIT_WEIGHTS at the best of those
@@ -2308,8 +2322,7 @@ def _refit_mixed(a, q, sn, Ed, ET, cells, rough, eavg, m, tw, eta, sw, b, s, rid
     color s) of m·sw·[b(E − E₅) + E₅ − z·E₆ + fms(1 − E)] + (1 − m)[s·E_d + (1 − tw)·b·(1 − E_d)]
     (E_d the dielectric albedo at the IOR sw modulates; z, fms of the F82 tint, which is s, from
     the previous iterate, two iterations), GL-weighted, ridge toward the fit; the least residual
-    wins (``own_ior``: the fit's IOR only, for a metal's diffuse share whose dielectric specular
-    reflects nothing). Returns (residual, IOR, weight) and the colors in ``b``, ``s``."""
+    wins. Returns (residual, IOR, weight) and the colors in ``b``, ``s``."""
     nmu = a.shape[0]
     b0 = (b[0], b[1], b[2])
     s0 = (s[0], s[1], s[2])
@@ -2324,8 +2337,6 @@ def _refit_mixed(a, q, sn, Ed, ET, cells, rough, eavg, m, tw, eta, sw, b, s, rid
     cs = np.empty(3)
     # two stages: the IORs at the fit's own weight, then the weights at the best IOR
     for k in range(ni + 1 + nw):
-        if own_ior and k < ni:
-            continue
         if k <= ni:
             e = eta if k == ni else _REFIT_IORS[k]
             w = sw
@@ -2585,7 +2596,7 @@ def _nb_mx_fit(fb, ET, q, R, A, ii, L, model, Hp, Hq, Hc, He, Hi, Hf, order, Dp,
             else:
                 _, e_new, sw_out = _refit_mixed(a_p, q, nodes, _unmanaged(nodes[3]), ET, cells, rough, eavg, m,
                                                 min(max(transmission[p], 0.0), 0.999), s_ior, sw_out, bcol, scol,
-                                                ridges[0], False)
+                                                ridges[0])
                 out_s[p, 8] = e_new
             _put3(out_base, p, (bcol[0], bcol[1], bcol[2]))
             _put3(out_spec, p, (scol[0], scol[1], scol[2]))

@@ -21,6 +21,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 
 from usdsmits.errors import SmitsError
@@ -180,6 +181,14 @@ class _Author:
         return src
 
 
+@functools.lru_cache(maxsize=None)
+def _input_types(ident):
+    """{input name: MaterialX type} of the standard library's nodedef ``ident`` (read once: the
+    library is loaded once and not modified)."""
+    nd = library().getNodeDef(ident)
+    return {i.getName(): i.getType() for i in nd.getActiveInputs()}
+
+
 def author_mtlx_network(layer, material_path, record, model: str | None = None, *, prefix: str = "mtlx_",
                         textures: dict | None = None):
     """Author ``record`` as the ``mtlx`` network of the Material at ``material_path`` in ``layer``.
@@ -199,8 +208,7 @@ def author_mtlx_network(layer, material_path, record, model: str | None = None, 
     ident = SURFACE_NODEDEFS.get(record.model)
     if ident is None:
         raise SmitsError(f"material {record.name}: unknown model {record.model!r}")
-    nd = library().getNodeDef(ident)
-    types = {i.getName(): i.getType() for i in nd.getActiveInputs()}
+    types = _input_types(ident)
     au = _Author(layer, material_path, prefix)
     with Sdf.ChangeBlock():
         mspec = Sdf.CreatePrimInLayer(layer, au.mat)
