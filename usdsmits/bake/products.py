@@ -31,9 +31,10 @@ convert`` does), ``smits_to_openpbr(stack)``, and the single-layer Smits network
 ``smits_to_single_layer(stack)`` (fitted in the Smits lobe space: a one-layer source comes back
 exactly; texels with transmitted light go through OpenPBR).  The fits read the front face's
 lobes alone, so the stack is collapsed for the front face only (``Stack.collapse(faces="front")``:
-the same lobes, without the back face's combinations), and texels whose evaluated inputs are identical bit for bit (the
-constant regions of the masks) are fitted once per run of :data:`DISTINCT_BLOCK` texels and
-scattered back (where the distinct inputs are at most :data:`DISTINCT_SHARE` of the run).
+the same lobes, without the back face's combinations), and texels whose evaluated inputs are
+identical bit for bit (the constant regions of the masks) are fitted once per run of
+:data:`DISTINCT_BLOCK` texels and scattered back (where the distinct inputs are at most
+:data:`DISTINCT_SHARE` of the run).
 
 Lighting
 --------
