@@ -222,10 +222,10 @@ def run(n_random=200, seed=7, write=True, render=True):
     from converters.mtlx_translate import materialx_translate_standard_surface_to_preview as mx_translate
 
     for name, ss in standard_surface_suite():
-        ours = F.smits_to_preview(F.standard_surface_to_smits(ss)[0])[0]
+        ours, _, route = F.mx_to_preview(ss)
         theirs = mx_translate(ss)
         bv = F.BatchValues(ss)  # the source evaluated once for both targets
-        row = dict(material=name, direction="standard_surface->preview",
+        row = dict(material=name, direction="standard_surface->preview", route=str(route[0]),
                    usdsmits={k: float(v[0]) for k, v in F.conversion_errors_batch(bv, ours, render=render).items()},
                    materialx={k: float(v[0]) for k, v in F.conversion_errors_batch(bv, theirs, render=render).items()})
         mx.append(row)
@@ -334,20 +334,26 @@ def write_doc(summary, rows, rt, n_random, seed, elapsed, mx=(), sweep=(), singl
               f"{tb:.4f} (against Storm itself: {ex:.4f})."]
     if mx:
         L += ["", "## Standard Surface → UsdPreviewSurface: usdsmits vs MaterialX's translation graph", "",
-              "Ours: `standard_surface_to_smits` then `smits_to_preview` (Storm-exact fit). MaterialX: "
+              "Ours: `fit.mx_to_preview` (Storm-exact): of the Smits route (`standard_surface_to_smits` then "
+              "`smits_to_preview`) and the direct parameter mapping, the one with the lower BSDF L1 against the "
+              "source (column *route*), refined by a coordinate search on diffuse scale and roughness against "
+              "the source. MaterialX: "
               "`NG_standard_surface_to_UsdPreviewSurface` folded to values "
               "(`converters/mtlx_translate.py`). Both measured against the Standard Surface source "
               "(batch figures, UsdPreviewSurface as Storm's shader).", "",
-              "| material | usdsmits BSDF L1 | MaterialX BSDF L1 | usdsmits sphere | MaterialX sphere | "
-              "usdsmits albedo | MaterialX albedo |", "|---|---|---|---|---|---|---|"]
+              "| material | route | usdsmits BSDF L1 | MaterialX BSDF L1 | usdsmits sphere | MaterialX sphere | "
+              "usdsmits albedo | MaterialX albedo |", "|---|---|---|---|---|---|---|---|"]
         for r in mx:
             a, b = r["usdsmits"], r["materialx"]
-            L.append(f"| {r['material']} | {a['bsdf_rel_l1']:.3f} | {b['bsdf_rel_l1']:.3f} | {a['sphere_rmse']:.3f} | "
-                     f"{b['sphere_rmse']:.3f} | {a['albedo_rmse']:.4f} | {b['albedo_rmse']:.4f} |")
-        wins = sum(r["usdsmits"]["bsdf_rel_l1"] < r["materialx"]["bsdf_rel_l1"] for r in mx)
-        L += ["", f"usdsmits has the lower BSDF L1 on {wins} of {len(mx)} materials (median "
+            L.append(f"| {r['material']} | {r.get('route', '')} | {a['bsdf_rel_l1']:.3f} | {b['bsdf_rel_l1']:.3f} | "
+                     f"{a['sphere_rmse']:.3f} | {b['sphere_rmse']:.3f} | {a['albedo_rmse']:.4f} | {b['albedo_rmse']:.4f} |")
+        wins = {m: sum(r["usdsmits"][m] < r["materialx"][m] for r in mx) for m in METRICS}
+        all3 = sum(all(r["usdsmits"][m] < r["materialx"][m] for m in METRICS) for r in mx)
+        L += ["", f"usdsmits has the lower BSDF L1 on {wins['bsdf_rel_l1']} of {len(mx)} materials (median "
               f"{np.median([r['usdsmits']['bsdf_rel_l1'] for r in mx]):.3f} vs "
-              f"{np.median([r['materialx']['bsdf_rel_l1'] for r in mx]):.3f})."]
+              f"{np.median([r['materialx']['bsdf_rel_l1'] for r in mx]):.3f}), the lower sphere RMSE on "
+              f"{wins['sphere_rmse']}, the lower albedo RMSE on {wins['albedo_rmse']}; lower on all three on "
+              f"{all3} of {len(mx)}."]
     L += ["", "Figures: the Smits → target tables (examples and random materials) and the roughness sweep use "
           "`conversion_errors_batch` (coarser shared quadrature, see its docstring; agreement with the accurate "
           "figures is tested in tests/test_fit.py), and so does the MaterialX comparison; the round-trip "

@@ -3357,3 +3357,110 @@ def standard_surface_to_smits(params):
     return _mx_to_smits(qq, "mx", tmu, coat, dropped, qd["emission"][:, None] * qd["emission_color"],
                         np.clip(qd["opacity"] @ np.array([0.2126, 0.7152, 0.0722]), 0, 1),
                         (qd["transmission"], np.maximum(qd["transmission_color"], 0), qd["thin"] > 0))
+
+
+# ----------------------------------------------------------------------------- MaterialX → UsdPreviewSurface
+
+#: coordinate-search rounds of :func:`mx_to_preview` (steps halve each round)
+MX_PREVIEW_ROUNDS = 8
+
+
+def _mx_direct_preview(params):
+    """UsdPreviewSurface by parameter mapping (what MaterialX's translation graphs do): base color ×
+    weight → diffuseColor, metalness, roughness, IOR, coat → clearcoat, emission, opacity."""
+    if isinstance(params, StandardSurfaceParams):
+        from .standard_surface import _derived
+
+        q, n = _derived(params)
+        return PreviewSurfaceParams(
+            diffuse_color=q["base"][:, None] * q["base_color"], metallic=q["metalness"],
+            roughness=q["specular_roughness"], ior=np.maximum(q["specular_IOR"], 1.0),
+            clearcoat=q["coat"] * q["coat_color"].mean(1), clearcoat_roughness=q["coat_roughness"],
+            emissive_color=q["emission"][:, None] * q["emission_color"], opacity=q["opacity"].mean(1))
+    from .openpbr import _derived
+
+    q, n = _derived(params)
+    return PreviewSurfaceParams(
+        diffuse_color=q["base_weight"][:, None] * q["base_color"], metallic=q["base_metalness"],
+        roughness=q["specular_roughness"], ior=np.maximum(q["specular_ior"], 1.0),
+        clearcoat=q["coat_weight"], clearcoat_roughness=q["coat_roughness"],
+        emissive_color=q["emission_luminance"][:, None] * q["emission_color"], opacity=q["geometry_opacity"])
+
+
+def _preview_points(p, n):
+    """Every init field of PreviewSurfaceParams ``p`` broadcast to ``n`` points (float copies)."""
+    import dataclasses
+
+    out = {}
+    for f in dataclasses.fields(p):
+        if not f.init:
+            continue
+        v = getattr(p, f.name)
+        if isinstance(v, str):
+            out[f.name] = v
+            continue
+        a = np.asarray(v, dtype=np.float64)
+        shape = (n, 3) if _color_field(p, f) else (n,)
+        out[f.name] = np.array(np.broadcast_to(a.reshape(-1, 3)[:1] if a.size == 3 and shape[1:] == (3,) and a.ndim < 2
+                                               else a, shape))
+    return out
+
+
+def mx_to_preview(params, exact=True):
+    """UsdPreviewSurface for OpenPBR / Standard Surface ``params`` (N points) fitted against the
+    source model itself: ``(PreviewSurfaceParams, dropped, route)``.
+
+    Two candidates per point, each measured against the source (:func:`conversion_errors_batch`,
+    BSDF relative L1): the Smits route (``standard_surface_to_smits`` / ``openpbr_to_smits``, then
+    :func:`smits_to_preview`) and the direct parameter mapping MaterialX's translation graphs use
+    (:func:`_mx_direct_preview`). The better one is then refined per point by a coordinate search on
+    the diffuse color's scale and the roughness (``MX_PREVIEW_ROUNDS`` rounds, steps halving from
+    0.08), which minimises the same L1 against the source; a step is kept only where it lowers it.
+    ``route``: (N,) ``"smits"`` or ``"direct"``, the candidate each point started from. (The
+    Smits route carries what the tables fit, the direct one what the source's dielectric and
+    Storm's share: Fresnel from the IOR and the diffuse under it; on plastics the latter is
+    closer, on metals and coats the former.)"""
+    if isinstance(params, StandardSurfaceParams):
+        stack, dropped = standard_surface_to_smits(params)
+    elif isinstance(params, OpenPBRParams):
+        stack, dropped = openpbr_to_smits(params)
+    else:
+        raise SmitsError(f"params: expected OpenPBRParams or StandardSurfaceParams, got {type(params).__name__}")
+    via, d2 = smits_to_preview(stack, exact=exact)
+    dropped = sorted(set(dropped) | set(d2))
+    src = BatchValues(params, exact=exact)
+    n = src.n
+
+    def l1(p):
+        return conversion_errors_batch(src, p, exact=exact, render=False)["bsdf_rel_l1"]
+
+    a, b = _preview_points(via, n), _preview_points(_mx_direct_preview(params), n)
+    ea, eb = l1(PreviewSurfaceParams(**a)), l1(PreviewSurfaceParams(**b))
+    direct = eb < ea
+    cur = {k: (v if isinstance(v, str) else np.where(direct[:, None] if np.ndim(v) == 2 else direct, b[k], v))
+           for k, v in a.items()}
+    best = np.where(direct, eb, ea)
+    base_dc = cur["diffuse_color"].copy()
+    scale = np.ones(n)
+    step = 0.08
+    for _ in range(MX_PREVIEW_ROUNDS):
+        for field in ("scale", "roughness"):
+            for sgn in (1.0, -1.0):
+                trial = dict(cur)
+                if field == "scale":
+                    s_try = np.maximum(scale * (1.0 + sgn * step), 0.0)
+                    trial["diffuse_color"] = np.clip(base_dc * s_try[:, None], 0.0, 1.0)
+                else:
+                    trial["roughness"] = np.clip(cur["roughness"] + sgn * step * 0.5, 0.0, 1.0)
+                e = l1(PreviewSurfaceParams(**trial))
+                ok = e < best
+                if not np.any(ok):
+                    continue
+                best = np.where(ok, e, best)
+                if field == "scale":
+                    scale = np.where(ok, s_try, scale)
+                    cur["diffuse_color"] = np.where(ok[:, None], trial["diffuse_color"], cur["diffuse_color"])
+                else:
+                    cur["roughness"] = np.where(ok, trial["roughness"], cur["roughness"])
+        step *= 0.5
+    return PreviewSurfaceParams(**cur), dropped, np.where(direct, "direct", "smits")

@@ -342,3 +342,39 @@ def test_materials_fitted_together_report_their_own_dropped_features(tmp_path):
                                         exact=False)
     got = rep.material("/Looks/Brushed").targets["preview"].errors
     assert abs(got["bsdf_rel_l1"] - float(alone["bsdf_rel_l1"][0])) < 1e-6
+
+
+def test_constant_materialx_source_to_preview_is_fitted_against_the_source(tmp_path):
+    """A constant Standard Surface document → UsdPreviewSurface: the report names the route the fit
+    took (fit.mx_to_preview) and its errors are against the Standard Surface source, at most those of
+    the route through the Smits network; the authored values are the fit's."""
+    import MaterialX as mx
+
+    from converters import fit as F
+    from converters.standard_surface import StandardSurfaceParams
+
+    doc = mx.createDocument()
+    sh = doc.addNode("standard_surface", "SR_red", "surfaceshader")
+    sh.setInputValue("base_color", mx.Color3(0.6, 0.08, 0.05), "color3")
+    sh.setInputValue("specular_roughness", 0.3, "float")
+    doc.addMaterialNode("M_red", sh)
+    src = tmp_path / "red.mtlx"
+    mx.writeToXmlFile(doc, str(src))
+    out = tmp_path / "red.usda"
+    rep = convert(src, out)
+    assert not _errors(str(out))
+    tr = rep.materials[0].targets["preview"]
+    assert tr.route in ("smits", "direct")
+    ss = StandardSurfaceParams(base_color=(0.6, 0.08, 0.05), specular_roughness=0.3)
+    fitted, _, route = F.mx_to_preview(ss, exact=False)
+    assert tr.route == route[0]
+    via = F.smits_to_preview(F.standard_surface_to_smits(ss)[0], exact=False)[0]
+    e_via = F.conversion_errors_batch(ss, via, exact=False)["bsdf_rel_l1"][0]
+    assert tr.errors["bsdf_rel_l1"] <= e_via + 1e-9
+    np.testing.assert_allclose(tr.errors["bsdf_rel_l1"],
+                               F.conversion_errors_batch(ss, fitted, exact=False)["bsdf_rel_l1"][0], rtol=1e-6)
+    stage = Usd.Stage.Open(str(out))
+    mats = [p for p in stage.Traverse() if p.IsA(UsdShade.Material)]
+    assert len(mats) == 1
+    shader = UsdShade.Material(mats[0]).ComputeSurfaceSource()[0]
+    np.testing.assert_allclose(shader.GetInput("roughness").Get(), np.ravel(fitted.roughness)[0], rtol=1e-6)

@@ -752,3 +752,34 @@ def test_openpbr_albedo_refit_lowers_the_albedo_error_of_metals():
     assert np.all(a1 < a0 + 1e-6), (a0, a1)
     assert np.median(a1 / a0) < 0.95, (a0, a1)
     assert np.median(l1) <= np.median(l0) * 1.02, (l0, l1)
+
+
+def test_mx_to_preview_keeps_the_better_candidate_and_refines_it():
+    """Standard Surface / OpenPBR → UsdPreviewSurface: the result's BSDF L1 against the source is at
+    most that of either candidate (the Smits route and the direct parameter mapping), strictly below
+    both on plastics (the refinement), the route says which candidate each point started from, and
+    points convert as they do alone."""
+    from converters.openpbr import OpenPBRParams
+    from converters.standard_surface import StandardSurfaceParams as S
+
+    ss = S(base_color=np.array([[0.6, 0.08, 0.05], [0.8, 0.8, 0.8], [1.0, 0.77, 0.33], [0.05, 0.1, 0.4]]),
+           metalness=np.array([0.0, 0.0, 1.0, 0.0]), specular_roughness=np.array([0.3, 0.7, 0.3, 0.45]),
+           coat=np.array([0.0, 0.0, 0.0, 1.0]), coat_roughness=0.05)
+    out, dropped, route = F.mx_to_preview(ss)
+    assert route.shape == (4,) and set(route) <= {"smits", "direct"}
+    l1 = lambda p: F.conversion_errors_batch(ss, p, render=False)["bsdf_rel_l1"]  # noqa: E731
+    e = l1(out)
+    via = l1(F.smits_to_preview(F.standard_surface_to_smits(ss)[0])[0])
+    direct = l1(F._mx_direct_preview(ss))
+    assert np.all(e <= np.minimum(via, direct) + 1e-12), (e, via, direct)
+    assert np.all(e[:2] < 0.95 * np.minimum(via, direct)[:2]), (e, via, direct)
+    one, _, r1 = F.mx_to_preview(S(base_color=(0.6, 0.08, 0.05), specular_roughness=0.3))
+    assert r1[0] == route[0]
+    np.testing.assert_allclose(np.ravel(one.roughness), np.ravel(out.roughness)[:1], rtol=1e-9)
+    np.testing.assert_allclose(np.reshape(one.diffuse_color, (-1, 3)), np.reshape(out.diffuse_color, (-1, 3))[:1],
+                               rtol=1e-9)
+    op, _, _ = F.mx_to_preview(OpenPBRParams(base_color=(0.6, 0.08, 0.05), specular_roughness=0.3))
+    assert F.conversion_errors_batch(OpenPBRParams(base_color=(0.6, 0.08, 0.05), specular_roughness=0.3), op,
+                                     render=False)["bsdf_rel_l1"][0] < 0.2
+    with pytest.raises(SmitsError):
+        F.mx_to_preview(PreviewSurfaceParams())

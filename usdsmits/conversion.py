@@ -192,6 +192,7 @@ class _Source:
         self.preview = preview       # PreviewRecord
         self.digest = digest
         self.dropped: list[str] = []
+        self.mx_params = None        # constant OpenPBR / Standard Surface params of a MaterialX source
 
 
 def _classify(prim, forced_context=None):
@@ -395,6 +396,8 @@ def _to_smits(src: _Source, material_path: str, file: str, baker: _Baker):
     if not textured:
         stack, dropped = to(res_params.params)
         src.graph = _stack_to_graph(stack, material_path, file)
+        if isinstance(res_params.params, (fit.OpenPBRParams, fit.StandardSurfaceParams)):
+            src.mx_params = res_params.params
         report.errors = _errors(fit, res_params.params, stack, exact=False)
     else:
         res = _record_resolution(rec, baker.max_res)
@@ -611,14 +614,20 @@ def _targets_from_smits(src: _Source, targets, mtlx_model, name, baker, exact=Tr
     out = {}
     for target in targets:
         params, dropped = _fit_target(target, mtlx_model, stack, exact)
+        route = ""
+        if target == "preview" and not res and src.mx_params is not None:
+            # a constant MaterialX source: fitted against the source model itself (the better of the
+            # Smits route and the direct mapping, refined; fit.mx_to_preview)
+            params, _, picked = fit.mx_to_preview(src.mx_params, exact=exact)
+            route = str(picked[0])
         tr = TargetReport(model="UsdPreviewSurface" if target == "preview" else MTLX_MODELS[mtlx_model],
                           context="universal" if target == "preview" else "mtlx",
-                          dropped=sorted(set(dropped)))
+                          dropped=sorted(set(dropped)), route=route)
         if res:
             tr.errors = _errors(fit, err_stack, _fit_target(target, mtlx_model, err_stack, exact)[0], exact=exact)
             tr.inputs = "textured"
         else:
-            tr.errors = _errors(fit, stack, params, exact=exact)
+            tr.errors = _errors(fit, src.mx_params if route else stack, params, exact=exact)
         before = len(baker.written)
         if target == "preview":
             consts, textures = _preview_outputs(params, name, res, baker, normal_path)

@@ -17,7 +17,7 @@ from dataclasses import asdict, dataclass, field
 __all__ = ["TargetReport", "MaterialReport", "ConversionReport", "CONVERTER_REVISION", "converter_version"]
 
 #: Bumped whenever a converter's output changes for the same input.
-CONVERTER_REVISION = 1
+CONVERTER_REVISION = 2
 
 
 def converter_version() -> str:
@@ -34,6 +34,10 @@ class TargetReport:
     dropped: list = field(default_factory=list)
     textures: list = field(default_factory=list)
     inputs: str = "constant"        # constant | textured
+    #: UsdPreviewSurface from a constant MaterialX source: the candidate the fit started from
+    #: ("smits": through the Smits network, "direct": the parameter mapping; fit.mx_to_preview),
+    #: its errors then against the MaterialX source itself; "" otherwise
+    route: str = ""
 
 
 @dataclass
