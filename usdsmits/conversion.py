@@ -941,6 +941,26 @@ def _row(params, i, color_fields):
     return {name: _point(v, i, name in color_fields) for name, v in _fields(params)}
 
 
+def _rows(params, n, color_fields):
+    """``[_row(params, i, color_fields) for i in range(n)]``, read column by column (one ``tolist``
+    per field instead of a numpy scalar per input): the same Python values."""
+    cols = []
+    for name, v in _fields(params):
+        if isinstance(v, str):
+            cols.append((name, [v] * n))
+            continue
+        arr = np.asarray(v)
+        if name in color_fields:
+            rows = arr.reshape(-1, 3)
+            vals = [tuple(float(x) for x in r) for r in (rows if rows.shape[0] > 1 else rows[:1]).tolist()]
+        else:
+            flat = arr.ravel()
+            flat = flat if flat.size > 1 else flat[:1]
+            vals = [bool(x) for x in flat.tolist()] if arr.dtype == bool else [float(x) for x in flat.tolist()]
+        cols.append((name, vals if len(vals) > 1 else vals * n))
+    return [{name: vals[i] for name, vals in cols} for i in range(n)]
+
+
 def _fields(params):
     """(name, value) of the init fields of a params dataclass."""
     import dataclasses
@@ -994,8 +1014,9 @@ def _fit_group(jobs, mtlx_model, exact):
         model = "UsdPreviewSurface" if target == "preview" else MTLX_MODELS[mtlx_model]
         mx_defaults = mio.nodedef_defaults(model) if target != "preview" else {}
         context = "universal" if target == "preview" else "mtlx"
+        rows = _rows(params, n, colors)
         for i, j in enumerate(jobs):
-            row = _row(params, i, colors)
+            row = rows[i]
             tr = TargetReport(model=model, context=context, dropped=dropped[i],
                               errors={k: float(np.asarray(v).ravel()[i]) for k, v in errors.items()})
             if target == "preview":
