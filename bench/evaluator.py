@@ -1,9 +1,10 @@
 """Evaluator throughput: one JSON line per figure.
 
 Figures (N = 10⁶ directions, float32, medians of repeated runs):
-- eval and sample, millions per second, through the public API and through the
-  kernels, one and two threads, for a lobe set shared by the batch (one
-  material) and for a lobe set per point (textured);
+- eval (and eval with the pdf), and sample, millions per second, through the
+  public API and through the kernels, one and two threads, for a lobe set shared
+  by the batch (one material: the float32 fused path) and for a lobe set per
+  point (textured);
 - the same lobes written in plain numpy, measured in the same run (peer);
 - Mitsuba 3's ``principled`` BSDF eval on the same number of directions, when
   ``mitsuba`` is importable (peer; its ``llvm_ad_rgb`` variant needs a recent
@@ -147,6 +148,9 @@ def main(argv=None):
             t = median_time(lambda: kernels.eval_pdf_chunked(*args_k, *soa_o, *soa_i, out[0], out[1], out[2],
                                                              out[3], False), args.repeat)
             emit(figure="eval", level="kernel", lobes=name, threads=threads, n=n, mevals_per_s=n / t / 1e6)
+            t = median_time(lambda: kernels.eval_pdf_chunked(*args_k, *soa_o, *soa_i, out[0], out[1], out[2],
+                                                             out[3], True), args.repeat)
+            emit(figure="eval_pdf", level="kernel", lobes=name, threads=threads, n=n, mevals_per_s=n / t / 1e6)
             t = median_time(lambda: kernels.eval_pdf_points(*args_k, *soa_o, *soa_i, out[0], out[1], out[2],
                                                             out[3], False), args.repeat)
             emit(figure="eval", level="kernel_per_point_loop", lobes=name, threads=threads, n=n,

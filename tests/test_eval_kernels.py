@@ -1,6 +1,7 @@
 """The chunked eval kernel's grouped path for lobe sets shared by a batch (kernels._frame_pass,
 _norm_lookup, _highlight_group) against the general paths it replaces: the per-slot vectorized
-loop (a lobe set with its fields per point) and the per-point scalar loop."""
+loop (a lobe set with its fields per point) and the per-point scalar loop; and the float32 fused path
+(kernels.fused_plan, eval_fused32) against double precision."""
 
 import dataclasses
 import math
@@ -85,6 +86,54 @@ N = 3001  # not a multiple of the chunk: the padded tail goes through the same p
 F32_RTOL = {"bumped_coat": 5e-4}
 
 
+# The lobe sets a float32 eval takes through the fused path (one frame of isotropic highlights a
+# face, no transmission); the others go through the grouped and per-slot paths.
+FUSED = {"one_layer", "mirror_metal", "eight_layers"}
+# The fused path against double precision: float32 parameters and directions, float32 arithmetic
+# (≤ 8e-6 measured on these cases; the per-point float32 path is off by up to 6e-3 on the mirror,
+# where it takes 1 − (h·n)² in float32).
+FUSED_RTOL = 2e-5
+
+
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_fused_path_takes_the_shared_float32_lobe_sets_it_can_hold(name):
+    lobes = CASES[name]()
+    F, slot_row, slot_frame, norm_tab, _, _ = lobes.kernel_args()
+    assert (kernels.fused_plan(F, slot_row, slot_frame, norm_tab)[0] >= 0) == (name in FUSED)
+    # never a lobe set per point
+    F, slot_row, slot_frame, norm_tab, _, _ = _tiled(lobes, 4).kernel_args()
+    assert F.shape[1] == 4
+
+
+def _near_mirror(wo, seed):
+    """Directions around the mirror of ``wo`` about +z, at angles from 1e-4 to 0.3 rad (inside the cones of
+    the sharp lobes, where random directions never go)."""
+    rng = np.random.default_rng(seed)
+    r = wo * np.array([-1.0, -1.0, 1.0])
+    v = r + 10.0 ** rng.uniform(-4.0, -0.5, (len(wo), 1)) * rng.normal(size=wo.shape)
+    return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+@pytest.mark.parametrize("name", sorted(FUSED))
+def test_fused_float32_path_agrees_with_double(name):
+    lobes = CASES[name]()
+    wo = _directions(7, N)
+    wi = _directions(8, N)
+    wi[::2] = _near_mirror(wo[::2], 9)
+    wo = wo.astype(np.float32)
+    wi = wi.astype(np.float32)
+    fused = _kernel(kernels.eval_pdf_chunked, lobes.astype(np.float32), wo, wi)
+    double = _kernel(kernels.eval_pdf_points, lobes.astype(np.float64), wo.astype(np.float64),
+                     wi.astype(np.float64))
+    scale = np.abs(double[:3]).max()
+    assert scale > 0 and np.count_nonzero(fused[0]) > N // 4  # the lobes are reached
+    np.testing.assert_allclose(fused[:3], double[:3], rtol=FUSED_RTOL, atol=1e-7 * scale)
+    np.testing.assert_allclose(fused[3], double[3], rtol=FUSED_RTOL, atol=1e-7 * double[3].max())
+    # eval without the pdf gives the same values
+    np.testing.assert_array_equal(_kernel(kernels.eval_pdf_chunked, lobes.astype(np.float32), wo, wi,
+                                          want_pdf=False)[:3], fused[:3])
+
+
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
 @pytest.mark.parametrize("name", sorted(CASES))
 def test_grouped_highlights_match_the_per_slot_path(name, dtype):
@@ -97,6 +146,16 @@ def test_grouped_highlights_match_the_per_slot_path(name, dtype):
     general = _kernel(kernels.eval_pdf_chunked, _tiled(shared, N), wo, wi)
     scale = np.abs(general[:3]).max()
     assert scale > 0
+    if dtype == np.float32 and name in FUSED:
+        # values from the fused path (more accurate than the per-slot float32 path: the test above);
+        # the pdf from the grouped path
+        double = _kernel(kernels.eval_pdf_points, shared.astype(np.float64), wo, wi)
+        # (values below 1e-25 are floors: the double paths clamp exp at e⁻⁸⁷, the fused one flushes to 0)
+        for rows in (slice(0, 3), 3):
+            err_fast = np.abs(fast[rows] - double[rows]).max()
+            err_general = np.abs(general[rows] - double[rows]).max()
+            assert err_fast <= err_general + 1e-7 * np.abs(double[rows]).max() + 1e-25
+        return
     np.testing.assert_allclose(fast[:3], general[:3], rtol=rtol, atol=rtol * 1e-3 * scale)
     np.testing.assert_allclose(fast[3], general[3], rtol=rtol, atol=rtol * 1e-3 * np.abs(general[3]).max())
     # eval without the pdf gives the same values

@@ -262,7 +262,9 @@ def test_one_lobe_set_broadcasts_against_many_directions():
     shared = us.lobes_from_params(us.SmitsParams(color=(0.5, 0.4, 0.3), roughness=0.3))
     wo = _random_hemisphere(rng, 100)
     wi = _random_hemisphere(rng, 100)
-    np.testing.assert_allclose(us.eval_bsdf(per_point, wo, wi), us.eval_bsdf(shared, wo, wi), rtol=1e-6)
+    # one lobe set goes through the float32 fused path, a lobe set per point through the per-slot path:
+    # the same values to float32 round-off (≤ 2e-6 relative here)
+    np.testing.assert_allclose(us.eval_bsdf(per_point, wo, wi), us.eval_bsdf(shared, wo, wi), rtol=1e-5)
 
 
 # Golden values (float64), guarding against silent changes of the look.

@@ -1205,22 +1205,506 @@ def eval_pdf_chunked(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, 
 
     A last partial chunk is padded to a full one, so every point goes through the vectorized
     loop bodies and its result does not depend on where the batch ends (see
-    :func:`sample_directions`)."""
+    :func:`sample_directions`). A shared float32 lobe set that the fused path holds (see
+    :func:`fused_plan`) goes through :func:`eval_fused32`."""
     stride = 1 if F.shape[1] > 1 else 0
-    n = wox.size
+    ins = (wox, woy, woz, wix, wiy, wiz)
+    plan = fused_plan(F, slot_row, slot_frame, norm_tab) if stride == 0 and F.dtype == np.float32 else None
+    fused = plan if plan is not None and plan[0] >= 0 else None
+    if fused is None:
+        _by_chunks(F, stride, ins, (out_r, out_g, out_b, out_pdf), lambda Fc, i, o: _eval_pdf_chunked(
+            Fc, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, *i, *o, bool(want_pdf), stride))
+        return
+    n_l, consts, tab = fused
+    face = F[:3, 0]
+    mx = np.float32(norm_tab.shape[1] - 1)
+    _by_chunks(F, stride, ins, (out_r, out_g, out_b, out_pdf), lambda Fc, i, o: eval_fused32(
+        n_l, consts, tab, face[0], face[1], face[2], mx, *i, *o, bool(want_pdf), numba.get_num_threads()))
+
+
+def _by_chunks(F, stride, inputs, outputs, run):
+    """``run(F, inputs, outputs)`` over the whole chunks, then over the last partial one padded to a
+    full chunk (copied back)."""
+    n = inputs[0].size
     full = (n // CHUNK) * CHUNK
     if full:
-        _eval_pdf_chunked(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, wox[:full], woy[:full],
-                          woz[:full], wix[:full], wiy[:full], wiz[:full], out_r[:full], out_g[:full], out_b[:full],
-                          out_pdf[:full], bool(want_pdf), stride)
+        run(F, [a[:full] for a in inputs], [a[:full] for a in outputs])
     if full == n:
         return
-    outs = (out_r, out_g, out_b, out_pdf)
-    Ft, ins, tmp = _padded_tail(F, stride, n, full, CHUNK, (wox, woy, woz, wix, wiy, wiz), outs)
-    _eval_pdf_chunked(Ft, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, *ins, *tmp, bool(want_pdf),
-                      stride)
-    for a, b in zip(outs, tmp):
+    Ft, ins, tmp = _padded_tail(F, stride, n, full, CHUNK, inputs, outputs)
+    run(Ft, ins, tmp)
+    for a, b in zip(outputs, tmp):
         a[full:] = b[:n - full]
+
+# --- shared lobe set, float32: one fused path ----------------------------------------------------
+#
+# The common case of the public eval (one material over a batch, no transmission, isotropic
+# highlights on one frame a face) has its own path in float32 arithmetic. The grouped path above
+# computes its frame in double (√ and ÷ in double are ~0.7 ns an element even vectorized) and walks
+# a chunk in six passes; this one walks it in three, all float32:
+#
+# - :func:`_fused_frame32`: the face of each point (its constants chosen lane by lane with selects,
+#   so both faces go through one loop), the diffuse lobe written to the outputs, and the highlights'
+#   frame: sin²θh as |h × n|²/|h|² (no cancellation near the peak, where 1 − (h·n)² in float32 would
+#   lose the exponent of a sharp lobe), (1 − h·wo)⁵, the geometric factor, the table cells of √μo, √μi;
+# - :func:`_fused_lookup32`: N(μi)·N(μo) of the face's lobes from rows laid side by side (one short
+#   vector load per direction, as :func:`_lane_lookup`);
+# - :func:`_fused_lobes32`: exp(−p·sin²θh) (:func:`_exp2f`, a float32 polynomial) and the colors;
+# - with the pdf, :func:`_fused_pdf32`: the selection weights and the sampling density of
+#   :func:`sample_direction` (the dot products of its half-vector Jacobians in double: they cancel where
+#   the folded half vector meets wo at a right angle, and the density spikes there).
+#
+# Accuracy against the double paths on the same float32 inputs, random and near-mirror directions:
+# eval and pdf ≤ 2e-5 relative, ≤ 8e-6 on most cases (tests/test_eval_kernels.py; the per-slot float32
+# path, which takes 1 − (h·n)² in float32, is off by up to 6e-3 on a mirror). What it does not take (a
+# transmitted slot, an anisotropic highlight, two highlight frames on a face, more than four
+# highlights, a lobe set per point, float64) goes through the paths above.
+
+FUSED_G = 4  # highlight lobes of a face the fused path holds
+_FC = 12 + 8 * FUSED_G  # constants of a face: diffuse normal, C⊥, C∥; highlight normal; 8 per lobe
+
+
+@numba.extending.intrinsic
+def _pow2f(typingctx, n):
+    """2ⁿ in float32 for an integer-valued float32 n in [−126, 127], from its exponent bits (vectorizes)."""
+    sig = numba.types.float32(numba.types.float32)
+
+    def codegen(context, builder, signature, args):
+        i32 = llvm_ir.IntType(32)
+        e = builder.add(builder.fptosi(args[0], i32), llvm_ir.Constant(i32, 127))
+        return builder.bitcast(builder.shl(e, llvm_ir.Constant(i32, 23)), llvm_ir.FloatType())
+    return sig, codegen
+
+
+@numba.njit(**_inline)
+def _exp2f(t):
+    """2^t in float32 for t ≤ 0: round to nearest and a degree-5 polynomial, relative error below 3e-7
+    (2 ulps); exactly 0 below 2⁻¹⁰⁰. The double paths clamp at e⁻⁸⁷ ≈ 2⁻¹²⁵·⁵ instead; in float32 that
+    floor times the lobe's other factors falls into subnormal numbers, which cost ~100 cycles an
+    operation here (the pdf pass of a sharp lobe over random directions ran 4× slower)."""
+    c = max(t, np.float32(-100.0))
+    n = np.rint(c)
+    f = c - n
+    p = np.float32(1.0) + f * (np.float32(0.6931472057) + f * (np.float32(0.2402264689) + f * (
+        np.float32(0.0555032878) + f * (np.float32(0.0096184890) + f * np.float32(0.0013399931)))))
+    return p * _pow2f(n) if t > np.float32(-100.0) else np.float32(0.0)
+
+
+@numba.njit(**_jit)
+def fused_plan(F, slot_row, slot_frame, norm_tab):
+    """(n_l, constants (2, _FC), tables) of the fused path for a shared float32 lobe set; n_l = −1 where
+    the path does not apply. ``tables[(face·n_x + j)·2G + l]`` holds lobe l's row of the normalization
+    table at cell j, ``+ G`` its difference to cell j + 1."""
+    n_x = norm_tab.shape[1]
+    G = FUSED_G
+    consts = np.zeros((2, _FC), dtype=np.float32)
+    tab = np.zeros(2 * n_x * 2 * G, dtype=np.float32)
+    n_l = 0
+    for face in range(2):
+        sgn = 1.0 if face == 0 else -1.0
+        frame = -1
+        count = 0
+        for slot in range(L.SLOTS_PER_FACE):
+            s = face * L.SLOTS_PER_FACE + slot
+            r = slot_row[s]
+            if r < 0:
+                continue
+            kind = _SLOT_KIND[slot]
+            fr = slot_frame[s]
+            if kind == L.KIND_DIFFUSE:
+                for a in range(3):
+                    consts[face, a] = sgn * F[fr + a, 0]
+                    consts[face, 3 + a] = F[r + a, 0]
+                    consts[face, 6 + a] = F[r + 3 + a, 0]
+                continue
+            if kind != L.KIND_HIGHLIGHT or F[r + L.F_P_T, 0] != F[r + L.F_P_B, 0] or count == G:
+                return -1, consts, tab
+            if frame >= 0 and fr != frame:
+                return -1, consts, tab
+            frame = fr
+            for a in range(3):
+                consts[face, 9 + a] = sgn * F[fr + a, 0]
+            p = F[r + L.F_P_T, 0]
+            c = 12 + 8 * count
+            for a in range(3):
+                consts[face, c + a] = F[r + a, 0]
+                consts[face, c + 3 + a] = F[r + 3 + a, 0] - F[r + a, 0]
+            consts[face, c + 6] = np.float32(np.float64(p) * LOG2E)
+            consts[face, c + 7] = np.float32(np.float64(p) * (0.25 * INV_PI) / (1.0 - exp_neg(-np.float64(p))))
+            coord = F[r + L.F_TABLE, 0]
+            prev = np.float32(0.0)
+            for ix in range(n_x):
+                v = np.float32(table_lookup(norm_tab, coord, (ix / (n_x - 1)) ** 2))
+                base = (face * n_x + ix) * 2 * G
+                tab[base + count] = v
+                if ix > 0:
+                    tab[base - 2 * G + G + count] = v - prev
+                prev = v
+            count += 1
+        n_l = max(n_l, count)
+    return n_l, consts, tab
+
+
+@numba.njit(**_inline)
+def _sel(front, a, b, i):
+    return a[i] if front else b[i]
+
+
+@numba.njit(**_inline)
+def _row12(c, face):
+    return (c[face, 0], c[face, 1], c[face, 2], c[face, 3], c[face, 4], c[face, 5], c[face, 6], c[face, 7],
+            c[face, 8], c[face, 9], c[face, 10], c[face, 11])
+
+
+@numba.njit(**_inline)
+def _row8(c, face, l):
+    o = 12 + 8 * l
+    return (c[face, o], c[face, o + 1], c[face, o + 2], c[face, o + 3], c[face, o + 4], c[face, o + 5],
+            c[face, o + 6], c[face, o + 7])
+
+
+@numba.njit(**_jit)
+def _fused_frame32(a, b, fnx, fny, fnz, mx, wox, woy, woz, wix, wiy, wiz, out_r, out_g, out_b,
+                   s2, f5, geo, fi, fo, side, ii, io):
+    """Pass 1 of the fused path: faces, the diffuse lobe (written to the outputs) and the highlights' frame."""
+    one = np.float32(1.0)
+    zero = np.float32(0.0)
+    inv_pi = np.float32(INV_PI)
+    tiny = np.float32(1e-30)
+    last = mx - one
+    stride = np.float32(2 * FUSED_G)
+    back_cells = (mx + one) * stride
+    for k in range(s2.size):
+        ox = wox[k]
+        oy = woy[k]
+        oz = woz[k]
+        ix = wix[k]
+        iy = wiy[k]
+        iz = wiz[k]
+        so = fnx * ox + fny * oy + fnz * oz
+        si = fnx * ix + fny * iy + fnz * iz
+        front = so >= zero
+        same = front == (si >= zero)
+        side[k] = zero if front else one
+        dx = _sel(front, a, b, 0)
+        dy = _sel(front, a, b, 1)
+        dz = _sel(front, a, b, 2)
+        mo = dx * ox + dy * oy + dz * oz
+        mi = dx * ix + dy * iy + dz * iz
+        ok = (mo > zero) & (mi > zero) & same
+        gg = (one - pow5(one - mo)) * (one - pow5(one - mi))
+        w = mi * inv_pi if ok else zero
+        out_r[k] = w * (_sel(front, a, b, 3) * gg + _sel(front, a, b, 6))
+        out_g[k] = w * (_sel(front, a, b, 4) * gg + _sel(front, a, b, 7))
+        out_b[k] = w * (_sel(front, a, b, 5) * gg + _sel(front, a, b, 8))
+        nx = _sel(front, a, b, 9)
+        ny = _sel(front, a, b, 10)
+        nz = _sel(front, a, b, 11)
+        mo = nx * ox + ny * oy + nz * oz
+        mi = nx * ix + ny * iy + nz * iz
+        hx = ox + ix
+        hy = oy + iy
+        hz = oz + iz
+        h2 = max(hx * hx + hy * hy + hz * hz, tiny)
+        cx = hy * nz - hz * ny
+        cy = hz * nx - hx * nz
+        cz = hx * ny - hy * nx
+        s2[k] = (cx * cx + cy * cy + cz * cz) / h2
+        hwo = (hx * ox + hy * oy + hz * oz) / np.sqrt(h2)
+        f5[k] = pow5(max(zero, one - hwo))
+        ok = (mo > zero) & (mi > zero) & same
+        geo[k] = mi / max(mi + mo - mi * mo, tiny) if ok else zero
+        # cells and weights in float32 arithmetic, one conversion to int32 (integer arithmetic on the
+        # cells went through 64-bit lanes)
+        xo = np.sqrt(min(max(mo, zero), one)) * mx
+        xi = np.sqrt(min(max(mi, zero), one)) * mx
+        jo = min(np.floor(xo), last)
+        ji = min(np.floor(xi), last)
+        fo[k] = xo - jo
+        fi[k] = xi - ji
+        base = zero if front else back_cells
+        io[k] = np.int32(jo * stride + base)
+        ii[k] = np.int32(ji * stride + base)
+
+
+def _lane_lookup32(lanes):
+    """As :func:`_lane_lookup` in float32 for the fused tables: (tab[a+l] + tab[a+G+l]·wa)·
+    (tab[b+l] + tab[b+G+l]·wb) for l < ``lanes``, one vector (G = FUSED_G)."""
+
+    @numba.extending.intrinsic
+    def lookup(typingctx, tab, a, b, wa, wb):
+        if not (isinstance(tab, numba.types.Array) and tab.ndim == 1 and tab.layout == "C"
+                and tab.dtype == numba.types.float32):
+            return None
+        sig = numba.types.UniTuple(numba.types.float32, lanes)(tab, numba.types.int32, numba.types.int32,
+                                                               numba.types.float32, numba.types.float32)
+
+        def codegen(context, builder, signature, args):
+            tab_v, a, b, wa, wb = args
+            data = context.make_array(signature.args[0])(context, builder, tab_v).data
+            vt = llvm_ir.VectorType(llvm_ir.FloatType(), lanes)
+            i32 = llvm_ir.IntType(32)
+            fast = ("fast",)
+
+            def load(i):
+                return builder.load(builder.bitcast(builder.gep(data, [i], inbounds=True), vt.as_pointer()), align=4)
+
+            def splat(x):
+                v = builder.insert_element(llvm_ir.Constant(vt, llvm_ir.Undefined), x, llvm_ir.Constant(i32, 0))
+                return builder.shuffle_vector(v, llvm_ir.Constant(vt, llvm_ir.Undefined),
+                                              llvm_ir.Constant(llvm_ir.VectorType(i32, lanes), [0] * lanes))
+
+            step = llvm_ir.Constant(i32, FUSED_G)
+            xa = builder.fadd(load(a), builder.fmul(load(builder.add(a, step)), splat(wa), flags=fast), flags=fast)
+            xb = builder.fadd(load(b), builder.fmul(load(builder.add(b, step)), splat(wb), flags=fast), flags=fast)
+            r = builder.fmul(xa, xb, flags=fast)
+            return context.make_tuple(builder, signature.return_type,
+                                      [builder.extract_element(r, llvm_ir.Constant(i32, l)) for l in range(lanes)])
+        return sig, codegen
+    return lookup
+
+
+_lookup2f = _lane_lookup32(2)
+_lookup4f = _lane_lookup32(4)
+
+
+@numba.njit(**_jit)
+def _fused_lookup32(n_l, tab, ii, fi, io, fo, nn):
+    """Pass 2: N(μi)·N(μo) of the point's face's lobes."""
+    if n_l <= 2:
+        for k in range(ii.size):
+            r0, r1 = _lookup2f(tab, ii[k], io[k], fi[k], fo[k])
+            nn[0, k] = r0
+            nn[1, k] = r1
+    else:
+        for k in range(ii.size):
+            r0, r1, r2, r3 = _lookup4f(tab, ii[k], io[k], fi[k], fo[k])
+            nn[0, k] = r0
+            nn[1, k] = r1
+            nn[2, k] = r2
+            nn[3, k] = r3
+
+
+@numba.njit(**_inline)
+def _fused_lobe(a, s, f, g, r, gg, bb):
+    """(r, g, b) plus one lobe (constants ``a``: C⊥ rgb, C∥ − C⊥ rgb, p·log₂e, d4):
+    exp(−p·s)·d4·g·(C⊥ + (C∥ − C⊥)·f), g = N(μi)·N(μo)·geometry (0 off the lobe's face)."""
+    e = _exp2f(-a[6] * s) * a[7] * g
+    return r + e * (a[0] + a[3] * f), gg + e * (a[1] + a[4] * f), bb + e * (a[2] + a[5] * f)
+
+
+@numba.njit(**_jit)
+def _fused_lobes32(n_l, c, face, s2, f5, geo, side, nn, out_r, out_g, out_b):
+    """Pass 3: the highlights of one face added to the outputs at the points that see it (one sweep a face,
+    so that a sweep holds one face's constants in registers; one loop per lobe count: a loop over the
+    lobes inside the loop over the points does not vectorize)."""
+    a0 = _row8(c, face, 0)
+    a1 = _row8(c, face, 1)
+    a2 = _row8(c, face, 2)
+    a3 = _row8(c, face, 3)
+    which = np.float32(face)
+    zero = np.float32(0.0)
+    if n_l == 1:
+        for k in range(s2.size):
+            q = geo[k] if side[k] == which else zero
+            r, g, b = _fused_lobe(a0, s2[k], f5[k], nn[0, k] * q, out_r[k], out_g[k], out_b[k])
+            out_r[k] = r
+            out_g[k] = g
+            out_b[k] = b
+    elif n_l == 2:
+        for k in range(s2.size):
+            q = geo[k] if side[k] == which else zero
+            s = s2[k]
+            f = f5[k]
+            r, g, b = _fused_lobe(a0, s, f, nn[0, k] * q, out_r[k], out_g[k], out_b[k])
+            r, g, b = _fused_lobe(a1, s, f, nn[1, k] * q, r, g, b)
+            out_r[k] = r
+            out_g[k] = g
+            out_b[k] = b
+    elif n_l == 3:
+        for k in range(s2.size):
+            q = geo[k] if side[k] == which else zero
+            s = s2[k]
+            f = f5[k]
+            r, g, b = _fused_lobe(a0, s, f, nn[0, k] * q, out_r[k], out_g[k], out_b[k])
+            r, g, b = _fused_lobe(a1, s, f, nn[1, k] * q, r, g, b)
+            r, g, b = _fused_lobe(a2, s, f, nn[2, k] * q, r, g, b)
+            out_r[k] = r
+            out_g[k] = g
+            out_b[k] = b
+    else:
+        for k in range(s2.size):
+            q = geo[k] if side[k] == which else zero
+            s = s2[k]
+            f = f5[k]
+            r, g, b = _fused_lobe(a0, s, f, nn[0, k] * q, out_r[k], out_g[k], out_b[k])
+            r, g, b = _fused_lobe(a1, s, f, nn[1, k] * q, r, g, b)
+            r, g, b = _fused_lobe(a2, s, f, nn[2, k] * q, r, g, b)
+            r, g, b = _fused_lobe(a3, s, f, nn[3, k] * q, r, g, b)
+            out_r[k] = r
+            out_g[k] = g
+            out_b[k] = b
+
+
+@numba.njit(**_inline)
+def _fused_pdf_common(a, sa, ox, oy, oz, ix, iy, iz):
+    """The pdf of :func:`sample_direction` at one point, the part the lobes share (the rule of
+    :func:`_diffuse_pdf_vec` and :func:`_highlight_pdf_vec` in float32, sin² from cross products):
+    (selection total and pdf sum of the diffuse, sin² of the direct and folded half vectors, their
+    density factors hn/|h·wo|, (1 − μo)⁵, μo > 0, μi > 0), with the constants of the point's face."""
+    one = np.float32(1.0)
+    zero = np.float32(0.0)
+    dx = a[0]
+    dy = a[1]
+    dz = a[2]
+    dmo = dx * ox + dy * oy + dz * oz
+    dmi = dx * ix + dy * iy + dz * iz
+    sel = max(sa[0] * (one - pow5(one - dmo)) + sa[1], zero) if dmo > zero else zero
+    acc = sel * dmi * np.float32(INV_PI) if dmi > zero else zero
+    nx = a[9]
+    ny = a[10]
+    nz = a[11]
+    mo = nx * ox + ny * oy + nz * oz
+    mi = nx * ix + ny * iy + nz * iz
+    # the density factors |h·n|/|h·wo| of the direct and the folded half vector (g = h − 2μi·n) cancel
+    # where h·wo → 0 (the folded one spikes there: 1e4 and more): their dot products in double
+    dox = np.float64(ox)
+    doy = np.float64(oy)
+    doz = np.float64(oz)
+    dix = np.float64(ix)
+    diy = np.float64(iy)
+    diz = np.float64(iz)
+    umo = np.float64(nx) * dox + np.float64(ny) * doy + np.float64(nz) * doz
+    umi = np.float64(nx) * dix + np.float64(ny) * diy + np.float64(nz) * diz
+    oi = dox * dix + doy * diy + doz * diz
+    hwo = dox * dox + doy * doy + doz * doz + oi
+    h2 = max(hwo + dix * dix + diy * diy + diz * diz + oi, 1e-30)
+    gwo = hwo - 2.0 * umi * umo
+    g2 = max(h2 - 4.0 * umi * umo, 1e-30)
+    qd = abs(umo + umi) / abs(hwo) if abs(hwo) > 1e-12 * math.sqrt(h2) else 0.0
+    qf = abs(umo - umi) / abs(gwo) if abs(gwo) > 1e-12 * math.sqrt(g2) else 0.0
+    # sin² of both from |h × n| (= |g × n|): h's components are exact sums where they cancel
+    hx = ox + ix
+    hy = oy + iy
+    hz = oz + iz
+    cx = hy * nz - hz * ny
+    cy = hz * nx - hx * nz
+    cz = hx * ny - hy * nx
+    c2 = cx * cx + cy * cy + cz * cz
+    s2 = c2 / np.float32(h2)
+    gs2 = c2 / np.float32(g2)
+    return sel, acc, s2, gs2, np.float32(qd), np.float32(qf), pow5(max(zero, one - mo)), mo > zero, mi > zero
+
+
+@numba.njit(**_inline)
+def _fused_pdf_lobe(la, sl, v, tot, acc):
+    """(selection total, pdf sum) plus one highlight: its weight at μo (mean C⊥, mean C∥ blended by
+    (1 − μo)⁵) times d4·(e^(−p·sin²)·factor) of the direct and the folded half vector."""
+    zero = np.float32(0.0)
+    f5o = v[6]
+    lsel = max(sl[0] * (np.float32(1.0) - f5o) + sl[1] * f5o, zero) if v[7] else zero
+    lp = la[7] * (_exp2f(-la[6] * v[2]) * v[4] + _exp2f(-la[6] * v[3]) * v[5]) if v[8] else zero
+    return tot + lsel, acc + lsel * lp
+
+
+@numba.njit(**_inline)
+def _mean_pair(a, o):
+    t = np.float32(1.0 / 3.0)
+    cp = (a[o] + a[o + 1] + a[o + 2]) * t
+    return cp, cp + (a[o + 3] + a[o + 4] + a[o + 5]) * t
+
+
+@numba.njit(**_inline)
+def _pdf_of(tot, acc, on, old):
+    return (acc / tot if tot > np.float32(0.0) else np.float32(0.0)) if on else old
+
+
+@numba.njit(**_jit)
+def _fused_pdf32(n_l, c, face, fnx, fny, fnz, wox, woy, woz, wix, wiy, wiz, out_pdf):
+    """The pdf pass of the fused path for the points that see ``face`` (one sweep a face, one loop per
+    lobe count, as :func:`_fused_lobes32`)."""
+    a = _row12(c, face)
+    d, dc = _mean_pair(a, 3)
+    sa = (d * np.float32(DIFFUSE_AVERAGE), dc - d)
+    l0 = _row8(c, face, 0)
+    l1 = _row8(c, face, 1)
+    l2 = _row8(c, face, 2)
+    l3 = _row8(c, face, 3)
+    s0 = _mean_pair(l0, 0)
+    s1 = _mean_pair(l1, 0)
+    s2 = _mean_pair(l2, 0)
+    s3 = _mean_pair(l3, 0)
+    zero = np.float32(0.0)
+    front = face == 0
+    if n_l <= 1:
+        for k in range(out_pdf.size):
+            on = (fnx * wox[k] + fny * woy[k] + fnz * woz[k] >= zero) == front
+            v = _fused_pdf_common(a, sa, wox[k], woy[k], woz[k], wix[k], wiy[k], wiz[k])
+            tot, acc = _fused_pdf_lobe(l0, s0, v, v[0], v[1])
+            out_pdf[k] = _pdf_of(tot, acc, on, out_pdf[k])
+    elif n_l == 2:
+        for k in range(out_pdf.size):
+            on = (fnx * wox[k] + fny * woy[k] + fnz * woz[k] >= zero) == front
+            v = _fused_pdf_common(a, sa, wox[k], woy[k], woz[k], wix[k], wiy[k], wiz[k])
+            tot, acc = _fused_pdf_lobe(l0, s0, v, v[0], v[1])
+            tot, acc = _fused_pdf_lobe(l1, s1, v, tot, acc)
+            out_pdf[k] = _pdf_of(tot, acc, on, out_pdf[k])
+    elif n_l == 3:
+        for k in range(out_pdf.size):
+            on = (fnx * wox[k] + fny * woy[k] + fnz * woz[k] >= zero) == front
+            v = _fused_pdf_common(a, sa, wox[k], woy[k], woz[k], wix[k], wiy[k], wiz[k])
+            tot, acc = _fused_pdf_lobe(l0, s0, v, v[0], v[1])
+            tot, acc = _fused_pdf_lobe(l1, s1, v, tot, acc)
+            tot, acc = _fused_pdf_lobe(l2, s2, v, tot, acc)
+            out_pdf[k] = _pdf_of(tot, acc, on, out_pdf[k])
+    else:
+        for k in range(out_pdf.size):
+            on = (fnx * wox[k] + fny * woy[k] + fnz * woz[k] >= zero) == front
+            v = _fused_pdf_common(a, sa, wox[k], woy[k], woz[k], wix[k], wiy[k], wiz[k])
+            tot, acc = _fused_pdf_lobe(l0, s0, v, v[0], v[1])
+            tot, acc = _fused_pdf_lobe(l1, s1, v, tot, acc)
+            tot, acc = _fused_pdf_lobe(l2, s2, v, tot, acc)
+            tot, acc = _fused_pdf_lobe(l3, s3, v, tot, acc)
+            out_pdf[k] = _pdf_of(tot, acc, on, out_pdf[k])
+
+
+@numba.njit(parallel=True, **_jit)
+def eval_fused32(n_l, c, tab, fnx, fny, fnz, mx, wox, woy, woz, wix, wiy, wiz, out_r, out_g, out_b, out_pdf,
+                 want_pdf, threads):
+    """Eval of the fused path over whole chunks (``wox.size`` a multiple of CHUNK); the constants from
+    :func:`fused_plan`, (fnx, fny, fnz) the face normal, mx = n_x − 1 of the table. The chunks go in
+    4·``threads`` runs, each with its scratch allocated once."""
+    n_chunks = wox.size // CHUNK
+    parts = min(n_chunks, 4 * threads)
+    for part in numba.prange(parts):
+        scratch = np.empty((6, CHUNK), dtype=np.float32)  # s2, f5, geometry, table weights, face
+        cells = np.empty((2, CHUNK), dtype=np.int32)
+        nn = np.empty((FUSED_G, CHUNK), dtype=np.float32)
+        front = _row12(c, 0)
+        back = _row12(c, 1)
+        for ci in range(part * n_chunks // parts, (part + 1) * n_chunks // parts):
+            lo = ci * CHUNK
+            hi = lo + CHUNK
+            o_r = out_r[lo:hi]
+            o_g = out_g[lo:hi]
+            o_b = out_b[lo:hi]
+            _fused_frame32(front, back, fnx, fny, fnz, mx, wox[lo:hi], woy[lo:hi], woz[lo:hi], wix[lo:hi], wiy[lo:hi],
+                           wiz[lo:hi], o_r, o_g, o_b, scratch[0], scratch[1], scratch[2], scratch[3], scratch[4],
+                           scratch[5], cells[0], cells[1])
+            n_back = 0.0
+            for k in range(CHUNK):
+                n_back += scratch[5, k]
+            if n_l > 0:
+                _fused_lookup32(n_l, tab, cells[0], scratch[3], cells[1], scratch[4], nn)
+                if n_back < CHUNK:
+                    _fused_lobes32(n_l, c, 0, scratch[0], scratch[1], scratch[2], scratch[5], nn, o_r, o_g, o_b)
+                if n_back > 0.0:
+                    _fused_lobes32(n_l, c, 1, scratch[0], scratch[1], scratch[2], scratch[5], nn, o_r, o_g, o_b)
+            if want_pdf:
+                for face in range(2):
+                    if (n_back < CHUNK) if face == 0 else (n_back > 0.0):
+                        _fused_pdf32(n_l, c, face, fnx, fny, fnz, wox[lo:hi], woy[lo:hi], woz[lo:hi], wix[lo:hi],
+                                     wiy[lo:hi], wiz[lo:hi], out_pdf[lo:hi])
 
 
 # --- chunked, vectorized sampling ------------------------------------------------
