@@ -46,16 +46,24 @@ _inline = dict(_jit, inline="always")
 _SLOT_KIND = np.array(L.SLOT_KIND, dtype=np.int32)
 
 
-@numba.extending.intrinsic
-def _pow2(typingctx, n):
-    """2ⁿ for an integer-valued double n in [−1022, 1023], built from its exponent bits (vectorizes)."""
-    sig = numba.types.float64(numba.types.float64)
+def _exponent_bits(float_type, ir_float, bits, bias, mantissa):
+    """An intrinsic: 2ⁿ for an integer-valued float n in the normal range of ``float_type``, built from
+    its exponent bits (vectorizes; numba's ``**`` does not)."""
 
-    def codegen(context, builder, signature, args):
-        i64 = llvm_ir.IntType(64)
-        e = builder.add(builder.fptosi(args[0], i64), llvm_ir.Constant(i64, 1023))
-        return builder.bitcast(builder.shl(e, llvm_ir.Constant(i64, 52)), llvm_ir.DoubleType())
-    return sig, codegen
+    @numba.extending.intrinsic
+    def pow2(typingctx, n):
+        sig = float_type(float_type)
+
+        def codegen(context, builder, signature, args):
+            it = llvm_ir.IntType(bits)
+            e = builder.add(builder.fptosi(args[0], it), llvm_ir.Constant(it, bias))
+            return builder.bitcast(builder.shl(e, llvm_ir.Constant(it, mantissa)), ir_float)
+        return sig, codegen
+    return pow2
+
+
+_pow2 = _exponent_bits(numba.types.float64, llvm_ir.DoubleType(), 64, 1023, 52)  # n in [−1022, 1023]
+_pow2f = _exponent_bits(numba.types.float32, llvm_ir.FloatType(), 32, 127, 23)  # n in [−126, 127]
 
 
 @numba.njit(**_inline)
@@ -793,53 +801,67 @@ def _frame_pass(nx, ny, nz, n_x, face_same, wox, woy, woz, wix, wiy, wiz, s2, f5
 GROUP = 4  # highlight slots of a face (the table layout of _norm_lookup assumes 4)
 
 
-def _lane_lookup(lanes):
-    """An intrinsic: lanes l < ``lanes`` of (tab[a+l] + tab[a+4+l]·wa)·(tab[b+l] + tab[b+4+l]·wb)·d4[l]·g,
-    computed as one vector (numba runs no SLP vectorizer, and LLVM emits no gathers for this CPU, so
-    lookups vectorized across points or across lobes are otherwise scalar code). No bounds check: the
-    caller keeps a, b ≤ len(tab) − 8 and len(d4) ≥ lanes."""
+def _lane_lookup(lanes, scaled):
+    """An intrinsic: lanes l < ``lanes`` of (tab[a+l] + tab[a+4+l]·wa)·(tab[b+l] + tab[b+4+l]·wb), times
+    d4[l]·g when ``scaled`` (float64 tables, :func:`_norm_lookup`), plain for the float32 tables of the
+    fused path; computed as one vector (numba runs no SLP vectorizer, and LLVM emits no gathers for this
+    CPU, so lookups vectorized across points or across lobes are otherwise scalar code). No bounds
+    check: the caller keeps a, b ≤ len(tab) − 8 and len(d4) ≥ lanes."""
+    nb_float = numba.types.float64 if scaled else numba.types.float32
+    ir_float = llvm_ir.DoubleType() if scaled else llvm_ir.FloatType()
+    index = numba.types.intp if scaled else numba.types.int32
 
-    @numba.extending.intrinsic
-    def lookup(typingctx, tab, a, b, wa, wb, d4, g):
-        for arr in (tab, d4):
-            if not (isinstance(arr, numba.types.Array) and arr.ndim == 1 and arr.layout == "C"
-                    and arr.dtype == numba.types.float64):
+    def typed(tab, d4):
+        return all(isinstance(arr, numba.types.Array) and arr.ndim == 1 and arr.layout == "C"
+                   and arr.dtype == nb_float for arr in (tab, d4))
+
+    def codegen(context, builder, signature, args):
+        tab_v, a, b, wa, wb = args[:5]
+        data = context.make_array(signature.args[0])(context, builder, tab_v).data
+        vt = llvm_ir.VectorType(ir_float, lanes)
+        i32 = llvm_ir.IntType(32)
+        fast = ("fast",)
+
+        def load(ptr, i):
+            return builder.load(builder.bitcast(builder.gep(ptr, [i], inbounds=True), vt.as_pointer()),
+                                align=8 if scaled else 4)
+
+        def splat(x):
+            v = builder.insert_element(llvm_ir.Constant(vt, llvm_ir.Undefined), x, llvm_ir.Constant(i32, 0))
+            return builder.shuffle_vector(v, llvm_ir.Constant(vt, llvm_ir.Undefined),
+                                          llvm_ir.Constant(llvm_ir.VectorType(i32, lanes), [0] * lanes))
+
+        four = llvm_ir.Constant(a.type, 4)
+        xa = builder.fadd(load(data, a), builder.fmul(load(data, builder.add(a, four)), splat(wa), flags=fast),
+                          flags=fast)
+        xb = builder.fadd(load(data, b), builder.fmul(load(data, builder.add(b, four)), splat(wb), flags=fast),
+                          flags=fast)
+        r = builder.fmul(xa, xb, flags=fast)
+        if scaled:
+            d4_data = context.make_array(signature.args[5])(context, builder, args[5]).data
+            r = builder.fmul(r, builder.fmul(load(d4_data, llvm_ir.Constant(a.type, 0)), splat(args[6]), flags=fast),
+                             flags=fast)
+        return context.make_tuple(builder, signature.return_type,
+                                  [builder.extract_element(r, llvm_ir.Constant(i32, l)) for l in range(lanes)])
+
+    out = numba.types.UniTuple(nb_float, lanes)
+    if scaled:
+        @numba.extending.intrinsic
+        def lookup(typingctx, tab, a, b, wa, wb, d4, g):
+            if not typed(tab, d4):
                 return None
-        sig = numba.types.UniTuple(numba.types.float64, lanes)(tab, numba.types.intp, numba.types.intp,
-                                                               numba.types.float64, numba.types.float64, d4,
-                                                               numba.types.float64)
-
-        def codegen(context, builder, signature, args):
-            tab_v, a, b, wa, wb, d4_v, g = args
-            data = context.make_array(signature.args[0])(context, builder, tab_v).data
-            d4_data = context.make_array(signature.args[5])(context, builder, d4_v).data
-            vt = llvm_ir.VectorType(llvm_ir.DoubleType(), lanes)
-            i32 = llvm_ir.IntType(32)
-            fast = ("fast",)
-
-            def load(ptr, i):
-                return builder.load(builder.bitcast(builder.gep(ptr, [i], inbounds=True), vt.as_pointer()), align=8)
-
-            def splat(x):
-                v = builder.insert_element(llvm_ir.Constant(vt, llvm_ir.Undefined), x, llvm_ir.Constant(i32, 0))
-                return builder.shuffle_vector(v, llvm_ir.Constant(vt, llvm_ir.Undefined),
-                                              llvm_ir.Constant(llvm_ir.VectorType(i32, lanes), [0] * lanes))
-
-            four = llvm_ir.Constant(a.type, 4)
-            xa = builder.fadd(load(data, a), builder.fmul(load(data, builder.add(a, four)), splat(wa), flags=fast),
-                              flags=fast)
-            xb = builder.fadd(load(data, b), builder.fmul(load(data, builder.add(b, four)), splat(wb), flags=fast),
-                              flags=fast)
-            scale = builder.fmul(load(d4_data, llvm_ir.Constant(a.type, 0)), splat(g), flags=fast)
-            r = builder.fmul(builder.fmul(xa, xb, flags=fast), scale, flags=fast)
-            return context.make_tuple(builder, signature.return_type,
-                                      [builder.extract_element(r, llvm_ir.Constant(i32, l)) for l in range(lanes)])
-        return sig, codegen
+            return out(tab, index, index, nb_float, nb_float, d4, nb_float), codegen
+    else:
+        @numba.extending.intrinsic
+        def lookup(typingctx, tab, a, b, wa, wb):
+            if not typed(tab, tab):
+                return None
+            return out(tab, index, index, nb_float, nb_float), codegen
     return lookup
 
 
-_lookup2 = _lane_lookup(2)
-_lookup4 = _lane_lookup(4)
+_lookup2 = _lane_lookup(2, True)
+_lookup4 = _lane_lookup(4, True)
 
 
 @numba.njit(**_jit)
@@ -1248,7 +1270,7 @@ def _by_chunks(F, stride, inputs, outputs, run):
 #   frame: sin²θh as |h × n|²/|h|² (no cancellation near the peak, where 1 − (h·n)² in float32 would
 #   lose the exponent of a sharp lobe), (1 − h·wo)⁵, the geometric factor, the table cells of √μo, √μi;
 # - :func:`_fused_lookup32`: N(μi)·N(μo) of the face's lobes from rows laid side by side (one short
-#   vector load per direction, as :func:`_lane_lookup`);
+#   vector load per direction, :func:`_lane_lookup`);
 # - :func:`_fused_lobes32`: exp(−p·sin²θh) (:func:`_exp2f`, a float32 polynomial) and the colors;
 # - with the pdf, :func:`_fused_pdf32`: the selection weights and the sampling density of
 #   :func:`sample_direction` (the dot products of its half-vector Jacobians in double: they cancel where
@@ -1262,18 +1284,6 @@ def _by_chunks(F, stride, inputs, outputs, run):
 
 FUSED_G = 4  # highlight lobes of a face the fused path holds
 _FC = 12 + 8 * FUSED_G  # constants of a face: diffuse normal, C⊥, C∥; highlight normal; 8 per lobe
-
-
-@numba.extending.intrinsic
-def _pow2f(typingctx, n):
-    """2ⁿ in float32 for an integer-valued float32 n in [−126, 127], from its exponent bits (vectorizes)."""
-    sig = numba.types.float32(numba.types.float32)
-
-    def codegen(context, builder, signature, args):
-        i32 = llvm_ir.IntType(32)
-        e = builder.add(builder.fptosi(args[0], i32), llvm_ir.Constant(i32, 127))
-        return builder.bitcast(builder.shl(e, llvm_ir.Constant(i32, 23)), llvm_ir.FloatType())
-    return sig, codegen
 
 
 @numba.njit(**_inline)
@@ -1427,45 +1437,8 @@ def _fused_frame32(a, b, fnx, fny, fnz, mx, wox, woy, woz, wix, wiy, wiz, out_r,
         ii[k] = np.int32(ji * stride + base)
 
 
-def _lane_lookup32(lanes):
-    """As :func:`_lane_lookup` in float32 for the fused tables: (tab[a+l] + tab[a+G+l]·wa)·
-    (tab[b+l] + tab[b+G+l]·wb) for l < ``lanes``, one vector (G = FUSED_G)."""
-
-    @numba.extending.intrinsic
-    def lookup(typingctx, tab, a, b, wa, wb):
-        if not (isinstance(tab, numba.types.Array) and tab.ndim == 1 and tab.layout == "C"
-                and tab.dtype == numba.types.float32):
-            return None
-        sig = numba.types.UniTuple(numba.types.float32, lanes)(tab, numba.types.int32, numba.types.int32,
-                                                               numba.types.float32, numba.types.float32)
-
-        def codegen(context, builder, signature, args):
-            tab_v, a, b, wa, wb = args
-            data = context.make_array(signature.args[0])(context, builder, tab_v).data
-            vt = llvm_ir.VectorType(llvm_ir.FloatType(), lanes)
-            i32 = llvm_ir.IntType(32)
-            fast = ("fast",)
-
-            def load(i):
-                return builder.load(builder.bitcast(builder.gep(data, [i], inbounds=True), vt.as_pointer()), align=4)
-
-            def splat(x):
-                v = builder.insert_element(llvm_ir.Constant(vt, llvm_ir.Undefined), x, llvm_ir.Constant(i32, 0))
-                return builder.shuffle_vector(v, llvm_ir.Constant(vt, llvm_ir.Undefined),
-                                              llvm_ir.Constant(llvm_ir.VectorType(i32, lanes), [0] * lanes))
-
-            step = llvm_ir.Constant(i32, FUSED_G)
-            xa = builder.fadd(load(a), builder.fmul(load(builder.add(a, step)), splat(wa), flags=fast), flags=fast)
-            xb = builder.fadd(load(b), builder.fmul(load(builder.add(b, step)), splat(wb), flags=fast), flags=fast)
-            r = builder.fmul(xa, xb, flags=fast)
-            return context.make_tuple(builder, signature.return_type,
-                                      [builder.extract_element(r, llvm_ir.Constant(i32, l)) for l in range(lanes)])
-        return sig, codegen
-    return lookup
-
-
-_lookup2f = _lane_lookup32(2)
-_lookup4f = _lane_lookup32(4)
+_lookup2f = _lane_lookup(2, False)  # FUSED_G = 4: the tables of the fused path have the same layout
+_lookup4f = _lane_lookup(4, False)
 
 
 @numba.njit(**_jit)
