@@ -1623,48 +1623,67 @@ def _smits_albedo_nodes(desc):
     (g(μ) = 1 − (1 − μ)⁵), a normalized highlight C⊥·A(μ; p) + (C∥ − C⊥)·B(μ; p) with the model's
     own tables (``usdsmits.model.tables``: A the albedo its normalization reaches, B the Schlick
     blend), bilinear in (√μ, ln p). One compiled pass per point."""
-    from usdsmits.model.tables import highlight_tables
+    Dp, Dq, Hc, Hp, Hq = _albedo_lobes(desc)
+    out = np.empty((Dp.shape[0], _GLMU.size, 3))
+    _nb_albedo_nodes(Dp, Dq, Hc, Hp, Hq, *_albedo_tables(), out)
+    return out
 
-    ht = highlight_tables()
+
+def _albedo_lobes(desc):
+    """The lobes :func:`_smits_albedo_nodes` reads: (Dp, Dq, Hc, Hp, Hq), contiguous float64."""
     Dp, Dq = (np.ascontiguousarray(x, dtype=np.float64) for x in desc["D"])
     P = Dp.shape[0]
     H = desc["Hc"].shape[0]
     Hc = np.ascontiguousarray(np.broadcast_to(desc["Hc"], (H, P)), dtype=np.float64)
     Hp = np.ascontiguousarray(np.broadcast_to(desc["Hp"], (H, P, 3)), dtype=np.float64)
     Hq = np.ascontiguousarray(np.broadcast_to(desc["Hq"], (H, P, 3)), dtype=np.float64)
+    return Dp, Dq, Hc, Hp, Hq
+
+
+@lru_cache(maxsize=1)
+def _albedo_tables():
+    """The tables and GL-node constants of :func:`_smits_albedo_nodes`: (g·20/21, the nodes' √μ
+    cells, ln p axis start and step, A, B, ln(1/peak fraction))."""
+    from usdsmits.model.tables import highlight_tables
+
+    ht = highlight_tables()
     fx = np.clip((np.sqrt(_GLMU) - ht.x[0]) / (ht.x[1] - ht.x[0]), 0.0, ht.n_x - 1 - 1e-9)
-    out = np.empty((P, _GLMU.size, 3))
-    _nb_albedo_nodes(Dp, Dq, Hc, Hp, Hq, _G * (20.0 / 21.0), fx, float(ht.log_p_min), float(ht.log_p_step),
-                     ht.albedo, ht.fresnel, math.log(1.0 / K.CONE_PEAK_FRACTION), out)
-    return out
+    return (_G * (20.0 / 21.0), fx, float(ht.log_p_min), float(ht.log_p_step), ht.albedo, ht.fresnel,
+            math.log(1.0 / K.CONE_PEAK_FRACTION))
+
+
+@_nb.njit(**_NJF)
+def _albedo_point(Dp, Dq, Hc, Hp, Hq, g2021, fx, log_p_min, log_p_step, TA, TB, ln_peak, i, out):
+    """Point ``i``'s rows of :func:`_smits_albedo_nodes` into ``out`` (GL nodes × RGB)."""
+    n_p = TA.shape[0]
+    nmu = fx.shape[0]
+    for n in range(nmu):
+        for c in range(3):
+            out[n, c] = Dp[i, c] * g2021[n] + Dq[i, c]
+    for h in range(Hc.shape[0]):
+        half = math.radians(Hc[h, i]) * 0.5
+        sh = math.sin(half)
+        p = ln_peak / (sh * sh) if sh != 0.0 else 1e300
+        lp = math.log(max(p, 1e-300))
+        fp = min(max((lp - log_p_min) / log_p_step, 0.0), n_p - 1 - 1e-9)
+        j = int(fp)
+        b = fp - math.floor(fp)
+        for n in range(nmu):
+            k = int(fx[n])
+            a = fx[n] - k
+            A = ((1 - a) * (1 - b) * TA[j, k] + a * (1 - b) * TA[j, k + 1] + (1 - a) * b * TA[j + 1, k]
+                 + a * b * TA[j + 1, k + 1])
+            B = ((1 - a) * (1 - b) * TB[j, k] + a * (1 - b) * TB[j, k + 1] + (1 - a) * b * TB[j + 1, k]
+                 + a * b * TB[j + 1, k + 1])
+            for c in range(3):
+                cp = Hp[h, i, c]
+                out[n, c] += cp * A + (Hq[h, i, c] - cp) * B
 
 
 @_nb.njit(**_NJF)
 def _nb_albedo_nodes(Dp, Dq, Hc, Hp, Hq, g2021, fx, log_p_min, log_p_step, TA, TB, ln_peak, out):
-    n_p = TA.shape[0]
-    nmu = fx.shape[0]
     for i in range(Dp.shape[0]):
-        for n in range(nmu):
-            for c in range(3):
-                out[i, n, c] = Dp[i, c] * g2021[n] + Dq[i, c]
-        for h in range(Hc.shape[0]):
-            half = math.radians(Hc[h, i]) * 0.5
-            sh = math.sin(half)
-            p = ln_peak / (sh * sh) if sh != 0.0 else 1e300
-            lp = math.log(max(p, 1e-300))
-            fp = min(max((lp - log_p_min) / log_p_step, 0.0), n_p - 1 - 1e-9)
-            j = int(fp)
-            b = fp - math.floor(fp)
-            for n in range(nmu):
-                k = int(fx[n])
-                a = fx[n] - k
-                A = ((1 - a) * (1 - b) * TA[j, k] + a * (1 - b) * TA[j, k + 1] + (1 - a) * b * TA[j + 1, k]
-                     + a * b * TA[j + 1, k + 1])
-                B = ((1 - a) * (1 - b) * TB[j, k] + a * (1 - b) * TB[j, k + 1] + (1 - a) * b * TB[j + 1, k]
-                     + a * b * TB[j + 1, k + 1])
-                for c in range(3):
-                    cp = Hp[h, i, c]
-                    out[i, n, c] += cp * A + (Hq[h, i, c] - cp) * B
+        _albedo_point(Dp, Dq, Hc, Hp, Hq, g2021, fx, log_p_min, log_p_step, TA, TB, ln_peak, i, out[i])
 
 
 @lru_cache(maxsize=1)
@@ -1735,15 +1754,17 @@ def _mx_fit(src, model_name, lobes=None):
     metallic = sc["metallic"]
     m_in = np.zeros(P) if metallic is None else np.ascontiguousarray(np.broadcast_to(metallic, (P,)), dtype=np.float64)
     model = {"openpbr": 0, "ss": 1}.get(model_name, 2)
-    # OpenPBR's colors are refitted to the source's directional albedo ("OpenPBR albedo refit", module docstring)
-    salb = _smits_albedo_nodes(desc) if model == 0 else np.zeros((P, _GLMU.size, 3))
+    # OpenPBR's colors are refitted to the source's directional albedo ("OpenPBR albedo refit", module
+    # docstring), made in the kernel for the points the refit reaches (_albedo_point)
     _nb_mx_fit(_family_buffer("mx"), *_mu_tables(), _lum_weights(), model,
                desc["Hp"], desc["Hq"], desc["Hc"], desc["He"], desc["Hi"], desc["Hf"], desc["order"], Dp, Dq,
                _metal_hint(sc, P), m_in,
                np.ascontiguousarray(np.broadcast_to(sc["transmission"], (P,)), dtype=np.float64),
                _hl_scratch(desc), np.empty((6, _GLMU.size)), base_color, spec_color, f0, f90, sv, flags,
-               salb, mf._schlick_tables(), np.ascontiguousarray(np.broadcast_to(sc["coated"], (P,)), dtype=np.bool_),
-               np.empty((8, 8)), np.empty((4, _GLMU.size)), np.array([REFIT_RIDGE, REFIT_RIDGE_METAL]))
+               *_albedo_tables(), mf._schlick_tables(),
+               np.ascontiguousarray(np.broadcast_to(sc["coated"], (P,)), dtype=np.bool_),
+               np.empty((8, 8)), np.empty((6, _GLMU.size)), np.array([REFIT_RIDGE, REFIT_RIDGE_METAL]),
+               np.empty(3 * _GLMU.size + 16))
     out = dict(m=sv[:, 0], base_color=base_color, rough=sv[:, 1], eta=sv[:, 2], spec_color=spec_color, cw=sv[:, 3],
                coat_ior=sv[:, 4], gc=sv[:, 5], f90=f90, f0=f0, use_coat=sv[:, 6] > 0.5, spec_roughness=sv[:, 7],
                spec_ior=sv[:, 8], spec_weight=sv[:, 9])
@@ -2260,19 +2281,18 @@ def _f82_moments(b, t, eavg):
 
 
 @_nb.njit(**_NJF)
-def _refit_metal(a, q, sn, eavg, sw, b, t, M, ridge):
+def _refit_metal(a, q, sn, eavg, sw, b, t, M, ridge, x0, fms):
     """A metal's (specular_weight, base_color, F82 tint) refitted to the source albedo ``a`` (GL
     nodes × RGB): linear least squares in (sw·F0, sw·z, sw) with the albedo
     sw·[F0(E − E₅) + E₅ − z·E₆ + fms(1 − E)] (``sn``: E, E₅, E₆ on the nodes; fms from the previous
-    iterate, three iterations), ridge toward the closed-form fit's values."""
+    iterate, three iterations), ridge toward the closed-form fit's values. ``x0`` (7), ``fms`` (3):
+    scratch."""
     nmu = a.shape[0]
-    x0 = np.empty(7)
     for c in range(3):
         z, fm = _f82_moments(b[c], t[c], eavg)
         x0[c] = sw * b[c]
         x0[3 + c] = sw * z
     x0[6] = sw
-    fms = np.empty(3)
     for _ in range(3):
         for c in range(3):
             z, fm = _f82_moments(b[c], t[c], eavg)
@@ -2314,7 +2334,7 @@ def _refit_metal(a, q, sn, eavg, sw, b, t, M, ridge):
 
 
 @_nb.njit(**_NJF)
-def _refit_mixed(a, q, sn, Ed, ET, cells, rough, eavg, m, tw, eta, sw, b, s, ridge):
+def _refit_mixed(a, q, sn, Ed, ET, cells, rough, eavg, m, tw, eta, sw, b, s, ridge, cb, cs, PB, PS):
     """A partly metallic point's (specular_ior, specular_weight, base_color, specular_color)
     refitted to the source albedo ``a``: for each specular IOR and weight tried (in two stages: the
     fit's own IOR and _REFIT_IORS at the fit's weight, then _REFIT_WEIGHTS at the best of those
@@ -2322,7 +2342,8 @@ def _refit_mixed(a, q, sn, Ed, ET, cells, rough, eavg, m, tw, eta, sw, b, s, rid
     color s) of m·sw·[b(E − E₅) + E₅ − z·E₆ + fms(1 − E)] + (1 − m)[s·E_d + (1 − tw)·b·(1 − E_d)]
     (E_d the dielectric albedo at the IOR sw modulates; z, fms of the F82 tint, which is s, from
     the previous iterate, two iterations), GL-weighted, ridge toward the fit; the least residual
-    wins. Returns (residual, IOR, weight) and the colors in ``b``, ``s``."""
+    wins. Returns (residual, IOR, weight) and the colors in ``b``, ``s``. ``cb``, ``cs`` (3), ``PB``, ``PS``
+    (GL nodes): scratch."""
     nmu = a.shape[0]
     b0 = (b[0], b[1], b[2])
     s0 = (s[0], s[1], s[2])
@@ -2333,8 +2354,6 @@ def _refit_mixed(a, q, sn, Ed, ET, cells, rough, eavg, m, tw, eta, sw, b, s, rid
     ni = len(_REFIT_IORS)
     nw = len(_REFIT_WEIGHTS)
     lam = ridge * nmu
-    cb = np.empty(3)
-    cs = np.empty(3)
     # two stages: the IORs at the fit's own weight, then the weights at the best IOR
     for k in range(ni + 1 + nw):
         if k <= ni:
@@ -2349,41 +2368,47 @@ def _refit_mixed(a, q, sn, Ed, ET, cells, rough, eavg, m, tw, eta, sw, b, s, rid
         for c in range(3):
             cb[c] = b0[c]
             cs[c] = s0[c]
+        # the normal matrix is the same for every channel and iteration: made once per candidate
+        a11 = 0.0
+        a12 = 0.0
+        a22 = 0.0
+        for n in range(nmu):
+            wn = q[1, n] * nmu
+            pb = m * w * (sn[0, n] - sn[1, n]) + (1 - m) * (1 - tw) * (1 - Ed[n])
+            ps = (1 - m) * Ed[n]
+            PB[n] = pb
+            PS[n] = ps
+            a11 += wn * pb * pb
+            a12 += wn * pb * ps
+            a22 += wn * ps * ps
+        a11 += lam
+        a22 += lam
+        det = a11 * a22 - a12 * a12
+        if abs(det) < 1e-300:
+            det = 1e-300
         res = 0.0
         for it in range(2):
-            res = 0.0
             for c in range(3):
                 z, fm = _f82_moments(cb[c], cs[c], eavg)
-                a11 = 0.0
-                a12 = 0.0
-                a22 = 0.0
                 r1 = 0.0
                 r2 = 0.0
                 for n in range(nmu):
                     wn = q[1, n] * nmu
-                    pb = m * w * (sn[0, n] - sn[1, n]) + (1 - m) * (1 - tw) * (1 - Ed[n])
-                    ps = (1 - m) * Ed[n]
                     rhs = a[n, c] - m * w * (sn[1, n] - z * sn[2, n] + fm * (1 - sn[0, n]))
-                    a11 += wn * pb * pb
-                    a12 += wn * pb * ps
-                    a22 += wn * ps * ps
-                    r1 += wn * pb * rhs
-                    r2 += wn * ps * rhs
-                a11 += lam
-                a22 += lam
+                    r1 += wn * PB[n] * rhs
+                    r2 += wn * PS[n] * rhs
                 r1 += lam * b0[c]
                 r2 += lam * s0[c]
-                det = a11 * a22 - a12 * a12
-                if abs(det) < 1e-300:
-                    det = 1e-300
                 xb = min(max((r1 * a22 - r2 * a12) / det, 0.0), 1.0)
                 xs = min(max((a11 * r2 - a12 * r1) / det, 0.0), 1.0)
-                for n in range(nmu):
-                    wn = q[1, n] * nmu
-                    pred = (m * w * (xb * (sn[0, n] - sn[1, n]) + sn[1, n] - z * sn[2, n] + fm * (1 - sn[0, n]))
-                            + (1 - m) * (xs * Ed[n] + (1 - tw) * xb * (1 - Ed[n])))
-                    res += wn * (pred - a[n, c]) ** 2
-                res += lam * ((xb - b0[c]) ** 2 + (xs - s0[c]) ** 2)
+                if it == 1:
+                    # (only the last iteration's residual is compared)
+                    for n in range(nmu):
+                        wn = q[1, n] * nmu
+                        pred = (m * w * (xb * (sn[0, n] - sn[1, n]) + sn[1, n] - z * sn[2, n] + fm * (1 - sn[0, n]))
+                                + (1 - m) * (xs * Ed[n] + (1 - tw) * xb * (1 - Ed[n])))
+                        res += wn * (pred - a[n, c]) ** 2
+                    res += lam * ((xb - b0[c]) ** 2 + (xs - s0[c]) ** 2)
                 cb[c] = xb
                 cs[c] = xs
         if res < best:
@@ -2399,10 +2424,12 @@ def _refit_mixed(a, q, sn, Ed, ET, cells, rough, eavg, m, tw, eta, sw, b, s, rid
 
 @_nb.njit(**_NJF)
 def _nb_mx_fit(fb, ET, q, R, A, ii, L, model, Hp, Hq, Hc, He, Hi, Hf, order, Dp, Dq, metal_hint, metallic,
-               transmission, single, mus, out_base, out_spec, out_f0, out_f90, out_s, flags, salb, ST, coated, lsq,
-               nodes, ridges):
+               transmission, single, mus, out_base, out_spec, out_f0, out_f90, out_s, flags, g2021, afx, alp0, alps,
+               TA, TB, ln_peak, ST, coated, lsq, nodes, ridges, tmp):
     """OpenPBR (``model`` 0) / Standard Surface (1) per point. ``single``, ``mus``: scratch
-    (:func:`_hl_scratch`, (6, GL nodes)); out_s columns: metalness, roughness, η, coat
+    (:func:`_hl_scratch`, (6, GL nodes)), ``lsq`` (8, 8), ``nodes`` (6, GL nodes), ``tmp`` (GL nodes × 3 + 16);
+    ``g2021`` … ``ln_peak``: :func:`_albedo_tables` (the source albedo of a point the refit reaches is
+    made there, :func:`_albedo_point`); out_s columns: metalness, roughness, η, coat
     weight, coat IOR, coat roughness, coat used, OpenPBR specular roughness and IOR (the inverses
     of its coat's widening and relative IOR; Standard Surface: roughness and η); flags: _MX_FLAGS.
     (Every array is used as a view without reference count: see _unmanaged.)"""
@@ -2411,11 +2438,14 @@ def _nb_mx_fit(fb, ET, q, R, A, ii, L, model, Hp, Hq, Hc, He, Hi, Hf, order, Dp,
     Hi, Hf, single = _unmanaged(Hi), _unmanaged(Hf), _unmanaged(single)
     Dp, Dq, metal_hint, metallic = _unmanaged(Dp), _unmanaged(Dq), _unmanaged(metal_hint), _unmanaged(metallic)
     out_base, out_spec = _unmanaged(out_base), _unmanaged(out_spec)
-    salb, ST, coated, lsq, nodes = _unmanaged(salb), _unmanaged(ST), _unmanaged(coated), _unmanaged(lsq), _unmanaged(nodes)
+    ST, coated, lsq, nodes = _unmanaged(ST), _unmanaged(coated), _unmanaged(lsq), _unmanaged(nodes)
+    g2021, afx, TA, TB, tmp = _unmanaged(g2021), _unmanaged(afx), _unmanaged(TA), _unmanaged(TB), _unmanaged(tmp)
     out_f0, out_f90 = _unmanaged(out_f0), _unmanaged(out_f90)
     nmu = q.shape[1]
     Ec, E, coat_t, tmu = _unmanaged(mus[0]), _unmanaged(mus[1]), _unmanaged(mus[2]), _unmanaged(mus[3])
     cells = _unmanaged(mus[4:6])
+    a_p = _unmanaged(tmp[:3 * nmu].reshape((nmu, 3)))
+    bcol, scol, x6, x3 = tmp[3 * nmu:3 * nmu + 3], tmp[3 * nmu + 3:3 * nmu + 6], tmp[3 * nmu + 6:3 * nmu + 13], tmp[3 * nmu + 13:3 * nmu + 16]
     _mu_cells(ET, q, cells)
     # no coat (weight 0): it passes T(μ) = 1 − 0·E_c = 1 exactly, whose moments are these
     for n in range(nmu):
@@ -2583,20 +2613,19 @@ def _nb_mx_fit(fb, ET, q, R, A, ii, L, model, Hp, Hq, Hc, He, Hi, Hf, order, Dp,
             # the albedo refit (module docstring): OpenPBR's colors refitted to the source's albedo over
             # the view cosines (the closed form above matches the highlight's energy as a whole; the
             # albedo figure weighs each view cosine, grazing ones included)
-            a_p = salb[p]
+            _albedo_point(Dp, Dq, Hc, Hp, Hq, g2021, afx, alp0, alps, TA, TB, ln_peak, p, a_p)
             _schlick_nodes(ST, cells, rough, nodes)
             eavg = mf._nb_ggx_albedo_avg(R, A, rough)
-            bcol = np.empty(3)
-            scol = np.empty(3)
             for c in range(3):
                 bcol[c] = out_base[p, c]
                 scol[c] = out_spec[p, c]
             if m >= 1 - 1e-9:
-                sw_out = _refit_metal(a_p, q, nodes, eavg, max(sw_out, 1e-4), bcol, scol, lsq, ridges[1])
+                sw_out = _refit_metal(a_p, q, nodes, eavg, max(sw_out, 1e-4), bcol, scol, lsq, ridges[1], x6, x3)
             else:
                 _, e_new, sw_out = _refit_mixed(a_p, q, nodes, _unmanaged(nodes[3]), ET, cells, rough, eavg, m,
                                                 min(max(transmission[p], 0.0), 0.999), s_ior, sw_out, bcol, scol,
-                                                ridges[0])
+                                                ridges[0], x6[:3], x6[3:6], _unmanaged(nodes[4]),
+                                                _unmanaged(nodes[5]))
                 out_s[p, 8] = e_new
             _put3(out_base, p, (bcol[0], bcol[1], bcol[2]))
             _put3(out_spec, p, (scol[0], scol[1], scol[2]))
