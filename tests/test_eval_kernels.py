@@ -214,3 +214,30 @@ def test_exp_neg_power_of_two_is_exact():
     np.testing.assert_array_equal(pow2(n), 2.0 ** n)
     x = -np.linspace(0.0, 87.0, 100001)
     assert np.max(np.abs(np.array([kernels.exp_neg(v) for v in x[::97]]) / np.exp(x[::97]) - 1.0)) < 1e-8
+
+
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_one_pass_sampler_gives_the_directions_of_the_four_pass_sampler(name):
+    """sample_directions takes one pass a chunk for the lobe sets of the fused path (kernels._sample_fused):
+    the same directions and lobe ids, bit for bit, as the four passes (kernels._sample_chunked), on both
+    faces and through the padded tail."""
+    lobes = CASES[name]().astype(np.float32)
+    n = 2 * kernels.SAMPLE_CHUNK + 37
+    wo = _directions(11, n).astype(np.float32)
+    u = np.random.default_rng(12).random((n, 3)).astype(np.float32)
+    ins = [np.ascontiguousarray(a) for a in (*wo.T, *u.T)]
+    got = [np.zeros(n, np.float32) for _ in range(3)] + [np.zeros(n, np.int32)]
+    want = [np.zeros(n, np.float32) for _ in range(3)] + [np.zeros(n, np.int32)]
+    args = lobes.kernel_args()
+    kernels.sample_directions(*args, *ins, *got)
+    F, slot_row, slot_frame, _, fresnel_tab, _ = args
+    kernels._sample_chunked(F, slot_row, slot_frame, fresnel_tab, *ins, *want, 0, kernels.SAMPLE_CHUNK)
+    full = (n // kernels.SAMPLE_CHUNK) * kernels.SAMPLE_CHUNK
+    for a, b in zip(got, want):
+        np.testing.assert_array_equal(a[:full], b[:full])
+    assert np.count_nonzero(got[3] >= 0) > n // 2 and np.all(np.isfinite(got[0]))
+    # the tail: a point's direction does not depend on where the batch ends
+    part = [np.zeros(n - full, np.float32) for _ in range(3)] + [np.zeros(n - full, np.int32)]
+    kernels.sample_directions(*args, *[a[full:] for a in ins], *part)
+    for a, b in zip(got, part):
+        np.testing.assert_array_equal(a[full:], b)

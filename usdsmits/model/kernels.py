@@ -1705,6 +1705,7 @@ def eval_fused32(n_l, c, tab, fnx, fny, fnz, mx, wox, woy, woz, wix, wiy, wiz, o
 # one scratch allocation per chunk (twenty were ~2 µs a chunk).
 
 SAMPLE_CHUNK = 1024
+assert CHUNK % SAMPLE_CHUNK == 0  # sample_directions pads a last partial chunk to CHUNK (_by_chunks)
 
 
 @numba.njit(**_inline)
@@ -2184,6 +2185,207 @@ def _sample_chunked(F, slot_row, slot_frame, fresnel_tab, wox, woy, woz, u0, u1,
                       u0[lo:hi], u1[lo:hi], u2[lo:hi], wix[lo:hi], wiy[lo:hi], wiz[lo:hi], lobe[lo:hi])
 
 
+# --- shared lobe set: sampling in one pass ------------------------------------------------------------
+#
+# For the lobe sets the fused eval path holds (one material: a diffuse and up to four isotropic
+# highlights on one frame a face, nothing transmitted), the four passes above collapse into one loop
+# over a chunk: the five selection weights, the choice, the chosen lobe's parameters (selects among
+# the five, no per-point parameter arrays) and the direction. Every expression is the one of
+# :func:`_weight_pass`, :func:`_choose_pass`, :func:`_param_pass` and :func:`_sample_vec` on the same
+# operand types (float32 fields, double arithmetic), so the directions and lobe ids are the same
+# (tests/test_eval_kernels.py compares them); a face a sweep, as the fused eval.
+
+
+@numba.njit(**_jit)
+def _sample_plan(F, slot_row, slot_frame, face):
+    """The constants of one face for :func:`_sample_fused_face`: diffuse (C⊥ rgb, C∥ rgb, normal),
+    its basis vector (double, as :func:`_param_pass`), the highlights' (C⊥ rgb, C∥ rgb, normal,
+    tangent), their (1/p, e^−p) and the slot positions (diffuse first)."""
+    wd = np.zeros(9, dtype=F.dtype)
+    td = np.zeros(3, dtype=np.float64)
+    wh = np.zeros((FUSED_G, 12), dtype=F.dtype)
+    qh = np.ones((FUSED_G, 2), dtype=np.float64)
+    pos = np.zeros(FUSED_G + 1, dtype=np.int64)
+    sgn = 1.0 if face == 0 else -1.0
+    count = 0
+    td[0] = 1.0
+    for slot in range(L.SLOTS_PER_FACE):
+        s = face * L.SLOTS_PER_FACE + slot
+        r = slot_row[s]
+        if r < 0:
+            continue
+        fr = slot_frame[s]
+        if _SLOT_KIND[slot] == L.KIND_DIFFUSE:
+            for a in range(6):
+                wd[a] = F[r + a, 0]
+            for a in range(3):
+                wd[6 + a] = F[fr + a, 0]
+            ax = sgn * F[fr, 0]
+            ay = sgn * F[fr + 1, 0]
+            az = sgn * F[fr + 2, 0]
+            sign = 1.0 if az >= 0.0 else -1.0
+            a = -1.0 / (sign + az)
+            td[0] = 1.0 + sign * ax * ax * a
+            td[1] = sign * ax * ay * a
+            td[2] = -sign * ax
+        elif _SLOT_KIND[slot] == L.KIND_HIGHLIGHT:
+            for a in range(6):
+                wh[count, a] = F[r + a, 0]
+            for a in range(6):
+                wh[count, 6 + a] = F[fr + a, 0]
+            pt = F[r + L.F_P_T, 0]
+            qh[count, 0] = 1.0 / pt
+            qh[count, 1] = exp_neg(-pt)
+            pos[1 + count] = slot
+            count += 1
+    return wd, td, wh, qh, pos
+
+
+@numba.njit(**_inline)
+def _hl_weight(c, sgn, ox, oy, oz):
+    """:func:`_weight_pass`'s highlight weight at wo of a lobe with fields ``c`` (0 below the horizon)."""
+    mo = sgn * (c[6] * ox + c[7] * oy + c[8] * oz)
+    f = pow5(1.0 - mo)
+    pr = c[0]
+    pg = c[1]
+    pb = c[2]
+    sel = ((pr + (c[3] - pr) * f) + (pg + (c[4] - pg) * f) + (pb + (c[5] - pb) * f)) * (1.0 / 3.0)
+    return max(sel, 0.0) if mo > 0.0 else 0.0
+
+
+@numba.njit(**_inline)
+def _pick(take, a, b):
+    return a if take else b
+
+
+@numba.njit(**_inline)
+def _row12f(w, l):
+    return (w[l, 0], w[l, 1], w[l, 2], w[l, 3], w[l, 4], w[l, 5], w[l, 6], w[l, 7], w[l, 8], w[l, 9], w[l, 10],
+            w[l, 11])
+
+
+@numba.njit(**_jit)
+def _sample_fused_face(face, wd, td, wh, qh, pos, fnx, fny, fnz, wox, woy, woz, u0, u1, u2, wix, wiy, wiz, lobe):
+    """One face's sweep of the one-pass sampler: the points that see ``face`` get their direction and lobe id."""
+    sgn = 1.0 if face == 0 else -1.0
+    d = (wd[0], wd[1], wd[2], wd[3], wd[4], wd[5], wd[6], wd[7], wd[8])
+    dt = (td[0], td[1], td[2])
+    h0 = _row12f(wh, 0)
+    h1 = _row12f(wh, 1)
+    h2 = _row12f(wh, 2)
+    h3 = _row12f(wh, 3)
+    iq0 = qh[0, 0]
+    iq1 = qh[1, 0]
+    iq2 = qh[2, 0]
+    iq3 = qh[3, 0]
+    ex0 = qh[0, 1]
+    ex1 = qh[1, 1]
+    ex2 = qh[2, 1]
+    ex3 = qh[3, 1]
+    base = 0 if face == 0 else L.SLOTS_PER_FACE
+    p1 = pos[1] + base
+    p2 = pos[2] + base
+    p3 = pos[3] + base
+    p4 = pos[4] + base
+    for k in range(wox.size):
+        ox = wox[k]
+        oy = woy[k]
+        oz = woz[k]
+        on = (fnx * ox + fny * oy + fnz * oz >= 0.0) == (face == 0)
+        # (1) weights, as _weight_pass
+        mo = sgn * (d[6] * ox + d[7] * oy + d[8] * oz)
+        g = (1.0 - pow5(1.0 - mo)) * DIFFUSE_AVERAGE
+        s0 = max(((d[0] * g + d[3]) + (d[1] * g + d[4]) + (d[2] * g + d[5])) * (1.0 / 3.0), 0.0) if mo > 0.0 else 0.0
+        s1 = _hl_weight(h0, sgn, ox, oy, oz)
+        s2 = _hl_weight(h1, sgn, ox, oy, oz)
+        s3 = _hl_weight(h2, sgn, ox, oy, oz)
+        s4 = _hl_weight(h3, sgn, ox, oy, oz)
+        # (2) the choice, as _choose_pass
+        target = ((((0.0 + s0) + s1) + s2) + s3 + s4) * u0[k]
+        slot = -1
+        done = False
+        acc = 0.0
+        slot = _pick((s0 > 0.0) & (not done), 0 + base, slot)
+        done = done | ((s0 > 0.0) & (target < acc + s0))
+        acc += s0
+        slot = _pick((s1 > 0.0) & (not done), p1, slot)
+        done = done | ((s1 > 0.0) & (target < acc + s1))
+        acc += s1
+        slot = _pick((s2 > 0.0) & (not done), p2, slot)
+        done = done | ((s2 > 0.0) & (target < acc + s2))
+        acc += s2
+        slot = _pick((s3 > 0.0) & (not done), p3, slot)
+        done = done | ((s3 > 0.0) & (target < acc + s3))
+        acc += s3
+        slot = _pick((s4 > 0.0) & (not done), p4, slot)
+        # (3) the chosen lobe's parameters, as _param_pass (defaults: the diffuse's)
+        hl = slot != base
+        c1 = slot == p1
+        c2 = slot == p2
+        c3 = slot == p3
+        cnx = sgn * _pick(c1, h0[6], _pick(c2, h1[6], _pick(c3, h2[6], h3[6]))) if hl else sgn * d[6]
+        cny = sgn * _pick(c1, h0[7], _pick(c2, h1[7], _pick(c3, h2[7], h3[7]))) if hl else sgn * d[7]
+        cnz = sgn * _pick(c1, h0[8], _pick(c2, h1[8], _pick(c3, h2[8], h3[8]))) if hl else sgn * d[8]
+        cax = np.float64(_pick(c1, h0[9], _pick(c2, h1[9], _pick(c3, h2[9], h3[9])))) if hl else dt[0]
+        cay = np.float64(_pick(c1, h0[10], _pick(c2, h1[10], _pick(c3, h2[10], h3[10])))) if hl else dt[1]
+        caz = np.float64(_pick(c1, h0[11], _pick(c2, h1[11], _pick(c3, h2[11], h3[11])))) if hl else dt[2]
+        inv_q = _pick(c1, iq0, _pick(c2, iq1, _pick(c3, iq2, iq3))) if hl else 1.0
+        ex = _pick(c1, ex0, _pick(c2, ex1, _pick(c3, ex2, ex3))) if hl else 1.0
+        # (4) the direction, as _sample_vec without transmission and anisotropy
+        v1 = u1[k]
+        v2 = u2[k]
+        cphi, sphi = sincos_turns(v1 if hl else v2)
+        lg = log_unit(1.0 - v2 * (1.0 - ex) if hl else v1 + (1.0 - v1) * ex)
+        ra = min(max(-lg * inv_q, 0.0), 1.0) if hl else v1
+        r = sqrt_fast(ra)
+        z = sqrt_fast(max(0.0, 1.0 - ra))
+        cbx = cny * caz - cnz * cay
+        cby = cnz * cax - cnx * caz
+        cbz = cnx * cay - cny * cax
+        lx = r * cphi
+        ly = r * sphi
+        vx = lx * cax + ly * cbx + z * cnx
+        vy = lx * cay + ly * cby + z * cny
+        vz = lx * caz + ly * cbz + z * cnz
+        hwo = vx * ox + vy * oy + vz * oz
+        wx = 2.0 * hwo * vx - ox if hl else vx
+        wy = 2.0 * hwo * vy - oy if hl else vy
+        wz = 2.0 * hwo * vz - oz if hl else vz
+        mi = wx * cnx + wy * cny + wz * cnz
+        fold = (mi < 0.0) if hl else False
+        wx = wx - 2.0 * mi * cnx if fold else wx
+        wy = wy - 2.0 * mi * cny if fold else wy
+        wz = wz - 2.0 * mi * cnz if fold else wz
+        inv = rsqrt(wx * wx + wy * wy + wz * wz)
+        none = slot < 0
+        wix[k] = _pick(on, 0.0 if none else wx * inv, wix[k])
+        wiy[k] = _pick(on, 0.0 if none else wy * inv, wiy[k])
+        wiz[k] = _pick(on, 1.0 if none else wz * inv, wiz[k])
+        lobe[k] = _pick(on, slot, lobe[k])
+
+
+@numba.njit(parallel=True, **_jit)
+def _sample_fused(F, slot_row, slot_frame, wox, woy, woz, u0, u1, u2, wix, wiy, wiz, lobe):
+    wd0, td0, wh0, qh0, pos0 = _sample_plan(F, slot_row, slot_frame, 0)
+    wd1, td1, wh1, qh1, pos1 = _sample_plan(F, slot_row, slot_frame, 1)
+    fnx = F[0, 0]
+    fny = F[1, 0]
+    fnz = F[2, 0]
+    n_chunks = wox.size // SAMPLE_CHUNK
+    for ci in numba.prange(n_chunks):
+        lo = ci * SAMPLE_CHUNK
+        hi = lo + SAMPLE_CHUNK
+        n_front = 0
+        for k in range(lo, hi):
+            n_front += 1 if fnx * wox[k] + fny * woy[k] + fnz * woz[k] >= 0.0 else 0
+        if n_front > 0:
+            _sample_fused_face(0, wd0, td0, wh0, qh0, pos0, fnx, fny, fnz, wox[lo:hi], woy[lo:hi], woz[lo:hi],
+                               u0[lo:hi], u1[lo:hi], u2[lo:hi], wix[lo:hi], wiy[lo:hi], wiz[lo:hi], lobe[lo:hi])
+        if n_front < SAMPLE_CHUNK:
+            _sample_fused_face(1, wd1, td1, wh1, qh1, pos1, fnx, fny, fnz, wox[lo:hi], woy[lo:hi], woz[lo:hi],
+                               u0[lo:hi], u1[lo:hi], u2[lo:hi], wix[lo:hi], wiy[lo:hi], wiz[lo:hi], lobe[lo:hi])
+
+
 def sample_directions(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, wox, woy, woz, u0, u1, u2,
                       wix, wiy, wiz, lobe):
     """Sample N directions (chunked, vectorized; same distribution as :func:`sample_direction`).
@@ -2194,16 +2396,14 @@ def sample_directions(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab,
     (the tracer's images are the same whatever the batch partition and thread count)."""
     stride = 1 if F.shape[1] > 1 else 0
     n = wox.size
-    full = (n // SAMPLE_CHUNK) * SAMPLE_CHUNK
-    if full:
-        _sample_chunked(F, slot_row, slot_frame, fresnel_tab, wox[:full], woy[:full], woz[:full], u0[:full],
-                        u1[:full], u2[:full], wix[:full], wiy[:full], wiz[:full], lobe[:full], stride, SAMPLE_CHUNK)
-    if full == n:
-        return
-    Ft, ins, outs = _padded_tail(F, stride, n, full, SAMPLE_CHUNK, (wox, woy, woz, u0, u1, u2), (wix, wiy, wiz, lobe))
-    _sample_chunked(Ft, slot_row, slot_frame, fresnel_tab, *ins, *outs, stride, SAMPLE_CHUNK)
-    for a, b in zip((wix, wiy, wiz, lobe), outs):
-        a[full:] = b[:n - full]
+    one_pass = stride == 0 and F.dtype == np.float32 and fused_plan(F, slot_row, slot_frame, norm_tab)[0] >= 0
+
+    def run(Fc, ins, outs):
+        if one_pass:
+            _sample_fused(Fc, slot_row, slot_frame, *ins, *outs)
+        else:
+            _sample_chunked(Fc, slot_row, slot_frame, fresnel_tab, *ins, *outs, stride, SAMPLE_CHUNK)
+    _by_chunks(F, stride, (wox, woy, woz, u0, u1, u2), (wix, wiy, wiz, lobe), run)
 
 
 # --- layout conversions for the public API (parallel: single-threaded numpy copies halved the

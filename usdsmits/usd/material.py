@@ -573,10 +573,17 @@ class _Reader:
         return out
 
     def read_layer_inputs(self, prim, defaults) -> dict:
+        # an input with nothing authored (no value, no connection) takes its default, as value_of would
+        # give it: asking the prim once for its authored names skips the attribute queries of the ~25
+        # inputs a layer usually leaves alone (a third of reading 1,000 materials)
+        authored = set(prim.GetAuthoredPropertyNames())
         inputs = {}
         for key, spec in LAYER_INPUTS.items():
             usd_name, type_name, default = spec[0], spec[1], spec[2]
             default = defaults.get(usd_name, default)
+            if f"inputs:{usd_name}" not in authored:
+                inputs[key] = default
+                continue
             inputs[key] = self.value_of(prim, usd_name, type_name, default, self._range_check(spec))
         return inputs
 
