@@ -1763,7 +1763,7 @@ def _mx_fit(src, model_name, lobes=None):
                _hl_scratch(desc), np.empty((6, _GLMU.size)), base_color, spec_color, f0, f90, sv, flags,
                *_albedo_tables(), mf._schlick_tables(),
                np.ascontiguousarray(np.broadcast_to(sc["coated"], (P,)), dtype=np.bool_),
-               np.empty((8, 8)), np.empty((6, _GLMU.size)), np.array([REFIT_RIDGE, REFIT_RIDGE_METAL]),
+               np.empty((8, 8)), np.empty((9, _GLMU.size)), np.array([REFIT_RIDGE, REFIT_RIDGE_METAL]),
                np.empty(3 * _GLMU.size + 16))
     out = dict(m=sv[:, 0], base_color=base_color, rough=sv[:, 1], eta=sv[:, 2], spec_color=spec_color, cw=sv[:, 3],
                coat_ior=sv[:, 4], gc=sv[:, 5], f90=f90, f0=f0, use_coat=sv[:, 6] > 0.5, spec_roughness=sv[:, 7],
@@ -2334,7 +2334,27 @@ def _refit_metal(a, q, sn, eavg, sw, b, t, M, ridge, x0, fms):
 
 
 @_nb.njit(**_NJF)
-def _refit_mixed(a, q, sn, Ed, ET, cells, rough, eavg, m, tw, eta, sw, b, s, ridge, cb, cs, PB, PS):
+def _solve2(r1, r2, a11, a12, a22, det):
+    """The 2×2 system [[a11, a12], [a12, a22]]·(b, s) = (r1, r2) (``det`` its determinant), each
+    clipped to [0, 1]."""
+    return (min(max((r1 * a22 - r2 * a12) / det, 0.0), 1.0), min(max((a11 * r2 - a12 * r1) / det, 0.0), 1.0))
+
+
+@_nb.njit(**_NJF)
+def _residual_channel(res, a, q, sn, Ed, c, mw, m, tw, xb, xs, z, fm):
+    """``res`` plus channel ``c``'s GL-weighted squared albedo residual of :func:`_refit_mixed`
+    (``mw`` = m·sw), added node by node."""
+    nmu = a.shape[0]
+    for n in range(nmu):
+        wn = q[1, n] * nmu
+        pred = (mw * (xb * (sn[0, n] - sn[1, n]) + sn[1, n] - z * sn[2, n] + fm * (1 - sn[0, n]))
+                + (1 - m) * (xs * Ed[n] + (1 - tw) * xb * (1 - Ed[n])))
+        res += wn * (pred - a[n, c]) ** 2
+    return res
+
+
+@_nb.njit(**_NJF)
+def _refit_mixed(a, q, sn, Ed, ET, cells, rough, eavg, m, tw, eta, sw, b, s, ridge, cb, cs, PB, PS, RH):
     """A partly metallic point's (specular_ior, specular_weight, base_color, specular_color)
     refitted to the source albedo ``a``: for each specular IOR and weight tried (in two stages: the
     fit's own IOR and _REFIT_IORS at the fit's weight, then _REFIT_WEIGHTS at the best of those
@@ -2343,7 +2363,7 @@ def _refit_mixed(a, q, sn, Ed, ET, cells, rough, eavg, m, tw, eta, sw, b, s, rid
     (E_d the dielectric albedo at the IOR sw modulates; z, fms of the F82 tint, which is s, from
     the previous iterate, two iterations), GL-weighted, ridge toward the fit; the least residual
     wins. Returns (residual, IOR, weight) and the colors in ``b``, ``s``. ``cb``, ``cs`` (3), ``PB``, ``PS``
-    (GL nodes): scratch."""
+    (GL nodes), ``RH`` (3, GL nodes): scratch."""
     nmu = a.shape[0]
     b0 = (b[0], b[1], b[2])
     s0 = (s[0], s[1], s[2])
@@ -2362,6 +2382,10 @@ def _refit_mixed(a, q, sn, Ed, ET, cells, rough, eavg, m, tw, eta, sw, b, s, rid
         else:
             e = be
             w = _REFIT_WEIGHTS[k - ni - 1]
+            if w == sw:
+                # (the best IOR at the fit's own weight was the first stage's: the same residual
+                # again, which cannot be below the best)
+                continue
         f0 = ((e - 1.0) / (e + 1.0)) ** 2
         eta_eff = mf._nb_f0_to_ior(min(w * f0, 0.99999))
         _diel_nodes(ET, cells, rough, eta_eff, Ed)
@@ -2376,41 +2400,89 @@ def _refit_mixed(a, q, sn, Ed, ET, cells, rough, eavg, m, tw, eta, sw, b, s, rid
             wn = q[1, n] * nmu
             pb = m * w * (sn[0, n] - sn[1, n]) + (1 - m) * (1 - tw) * (1 - Ed[n])
             ps = (1 - m) * Ed[n]
-            PB[n] = pb
-            PS[n] = ps
-            a11 += wn * pb * pb
-            a12 += wn * pb * ps
-            a22 += wn * ps * ps
+            u = wn * pb
+            v = wn * ps
+            PB[n] = u
+            PS[n] = v
+            a11 += u * pb
+            a12 += u * ps
+            a22 += v * ps
         a11 += lam
         a22 += lam
         det = a11 * a22 - a12 * a12
         if abs(det) < 1e-300:
             det = 1e-300
         res = 0.0
+        mw = m * w
         for it in range(2):
-            for c in range(3):
-                z, fm = _f82_moments(cb[c], cs[c], eavg)
-                r1 = 0.0
-                r2 = 0.0
-                for n in range(nmu):
-                    wn = q[1, n] * nmu
-                    rhs = a[n, c] - m * w * (sn[1, n] - z * sn[2, n] + fm * (1 - sn[0, n]))
-                    r1 += wn * PB[n] * rhs
-                    r2 += wn * PS[n] * rhs
-                r1 += lam * b0[c]
-                r2 += lam * s0[c]
-                xb = min(max((r1 * a22 - r2 * a12) / det, 0.0), 1.0)
-                xs = min(max((a11 * r2 - a12 * r1) / det, 0.0), 1.0)
-                if it == 1:
-                    # (only the last iteration's residual is compared)
+            # the three channels in one pass over the nodes (each channel's sums in the same order
+            # as channel by channel: independent chains)
+            z0, fm0 = _f82_moments(cb[0], cs[0], eavg)
+            z1, fm1 = _f82_moments(cb[1], cs[1], eavg)
+            z2, fm2 = _f82_moments(cb[2], cs[2], eavg)
+            r10 = 0.0
+            r20 = 0.0
+            r11 = 0.0
+            r21 = 0.0
+            r12 = 0.0
+            r22 = 0.0
+            if it == 0 and k <= ni:
+                # the first iteration starts from the fit's colors: at the fit's own weight (the
+                # first stage) its right-hand sides are the same for every IOR, made once
+                if k == 0:
                     for n in range(nmu):
-                        wn = q[1, n] * nmu
-                        pred = (m * w * (xb * (sn[0, n] - sn[1, n]) + sn[1, n] - z * sn[2, n] + fm * (1 - sn[0, n]))
-                                + (1 - m) * (xs * Ed[n] + (1 - tw) * xb * (1 - Ed[n])))
-                        res += wn * (pred - a[n, c]) ** 2
-                    res += lam * ((xb - b0[c]) ** 2 + (xs - s0[c]) ** 2)
-                cb[c] = xb
-                cs[c] = xs
+                        s0n = sn[0, n]
+                        s1n = sn[1, n]
+                        s2n = sn[2, n]
+                        RH[0, n] = a[n, 0] - mw * (s1n - z0 * s2n + fm0 * (1 - s0n))
+                        RH[1, n] = a[n, 1] - mw * (s1n - z1 * s2n + fm1 * (1 - s0n))
+                        RH[2, n] = a[n, 2] - mw * (s1n - z2 * s2n + fm2 * (1 - s0n))
+                for n in range(nmu):
+                    u = PB[n]
+                    v = PS[n]
+                    rhs = RH[0, n]
+                    r10 += u * rhs
+                    r20 += v * rhs
+                    rhs = RH[1, n]
+                    r11 += u * rhs
+                    r21 += v * rhs
+                    rhs = RH[2, n]
+                    r12 += u * rhs
+                    r22 += v * rhs
+            else:
+                for n in range(nmu):
+                    u = PB[n]
+                    v = PS[n]
+                    s0n = sn[0, n]
+                    s1n = sn[1, n]
+                    s2n = sn[2, n]
+                    rhs = a[n, 0] - mw * (s1n - z0 * s2n + fm0 * (1 - s0n))
+                    r10 += u * rhs
+                    r20 += v * rhs
+                    rhs = a[n, 1] - mw * (s1n - z1 * s2n + fm1 * (1 - s0n))
+                    r11 += u * rhs
+                    r21 += v * rhs
+                    rhs = a[n, 2] - mw * (s1n - z2 * s2n + fm2 * (1 - s0n))
+                    r12 += u * rhs
+                    r22 += v * rhs
+            xb0, xs0 = _solve2(r10 + lam * b0[0], r20 + lam * s0[0], a11, a12, a22, det)
+            xb1, xs1 = _solve2(r11 + lam * b0[1], r21 + lam * s0[1], a11, a12, a22, det)
+            xb2, xs2 = _solve2(r12 + lam * b0[2], r22 + lam * s0[2], a11, a12, a22, det)
+            if it == 1:
+                # (only the last iteration's residual is compared) channel by channel; its terms are
+                # ≥ 0, so a partial sum already at the best cannot end below it: the rest is skipped
+                res = _residual_channel(res, a, q, sn, Ed, 0, mw, m, tw, xb0, xs0, z0, fm0)
+                res += lam * ((xb0 - b0[0]) ** 2 + (xs0 - s0[0]) ** 2)
+                if res >= best:
+                    break
+                res = _residual_channel(res, a, q, sn, Ed, 1, mw, m, tw, xb1, xs1, z1, fm1)
+                res += lam * ((xb1 - b0[1]) ** 2 + (xs1 - s0[1]) ** 2)
+                if res >= best:
+                    break
+                res = _residual_channel(res, a, q, sn, Ed, 2, mw, m, tw, xb2, xs2, z2, fm2)
+                res += lam * ((xb2 - b0[2]) ** 2 + (xs2 - s0[2]) ** 2)
+            cb[0], cb[1], cb[2] = xb0, xb1, xb2
+            cs[0], cs[1], cs[2] = xs0, xs1, xs2
         if res < best:
             best = res
             be, bw = e, w
@@ -2427,7 +2499,7 @@ def _nb_mx_fit(fb, ET, q, R, A, ii, L, model, Hp, Hq, Hc, He, Hi, Hf, order, Dp,
                transmission, single, mus, out_base, out_spec, out_f0, out_f90, out_s, flags, g2021, afx, alp0, alps,
                TA, TB, ln_peak, ST, coated, lsq, nodes, ridges, tmp):
     """OpenPBR (``model`` 0) / Standard Surface (1) per point. ``single``, ``mus``: scratch
-    (:func:`_hl_scratch`, (6, GL nodes)), ``lsq`` (8, 8), ``nodes`` (6, GL nodes), ``tmp`` (GL nodes × 3 + 16);
+    (:func:`_hl_scratch`, (6, GL nodes)), ``lsq`` (8, 8), ``nodes`` (9, GL nodes), ``tmp`` (GL nodes × 3 + 16);
     ``g2021`` … ``ln_peak``: :func:`_albedo_tables` (the source albedo of a point the refit reaches is
     made there, :func:`_albedo_point`); out_s columns: metalness, roughness, η, coat
     weight, coat IOR, coat roughness, coat used, OpenPBR specular roughness and IOR (the inverses
@@ -2581,24 +2653,23 @@ def _nb_mx_fit(fb, ET, q, R, A, ii, L, model, Hp, Hq, Hc, He, Hi, Hf, order, Dp,
         s_rough, s_ior = rough, max(eta_d, 1.0001)
         if model == 0 and cw > 0:
             # base roughness widened by the coat and specular IOR relative to it: invert both
+            # (the two bisections side by side, their steps as selects: independent chains, no
+            # unpredictable branches)
             rc4 = 2 * (gc * gc) * (gc * gc)
             lo, hi = 0.0, 1.0
-            for _ in range(40):
-                mid = 0.5 * (lo + hi)
-                if _widen(mid, rc4, cw) < rough:
-                    lo = mid
-                else:
-                    hi = mid
-            s_rough = 0.5 * (lo + hi)
             target = s_ior
-            lo, hi = max(coat_ior, 1.0001), 6.0
+            lo2, hi2 = max(coat_ior, 1.0001), 6.0
             for _ in range(40):
                 mid = 0.5 * (lo + hi)
-                if _relative_ior(mid, coat_ior, cw) < target:
-                    lo = mid
-                else:
-                    hi = mid
-            s_ior = 0.5 * (lo + hi)
+                below = _widen(mid, rc4, cw) < rough
+                lo = mid if below else lo
+                hi = hi if below else mid
+                mid2 = 0.5 * (lo2 + hi2)
+                below2 = _relative_ior(mid2, coat_ior, cw) < target
+                lo2 = mid2 if below2 else lo2
+                hi2 = hi2 if below2 else mid2
+            s_rough = 0.5 * (lo + hi)
+            s_ior = 0.5 * (lo2 + hi2)
             # a full coat sees only max(s/c, c/s): s = c/η below the coat's IOR gives the same
             # surface; take whichever of the two lies nearer the usual 1.5
             low = coat_ior / target
@@ -2625,7 +2696,7 @@ def _nb_mx_fit(fb, ET, q, R, A, ii, L, model, Hp, Hq, Hc, He, Hi, Hf, order, Dp,
                 _, e_new, sw_out = _refit_mixed(a_p, q, nodes, _unmanaged(nodes[3]), ET, cells, rough, eavg, m,
                                                 min(max(transmission[p], 0.0), 0.999), s_ior, sw_out, bcol, scol,
                                                 ridges[0], x6[:3], x6[3:6], _unmanaged(nodes[4]),
-                                                _unmanaged(nodes[5]))
+                                                _unmanaged(nodes[5]), _unmanaged(nodes[6:9]))
                 out_s[p, 8] = e_new
             _put3(out_base, p, (bcol[0], bcol[1], bcol[2]))
             _put3(out_spec, p, (scol[0], scol[1], scol[2]))
