@@ -1906,6 +1906,32 @@ def _param_pass(s, kind, sgn, nx, ny, nz, tx, ty, tz, p_t, p_b, eta, slot,
 
 
 @numba.njit(**_inline)
+def _frame_direction(hl, tr, tir, r, z, cphi, sphi, cax, cay, caz, ccx, ccy, ccz, cnx, cny, cnz, ox, oy, oz):
+    """The sampled direction, normalized: (r·cos φ, r·sin φ, z) in the frame (A, C × A, C), reflected
+    about it for a highlight, then folded about the normal n (a highlight below the horizon; a
+    transmitted lobe on the wrong side, ``tir`` its total internal reflection)."""
+    cbx = ccy * caz - ccz * cay
+    cby = ccz * cax - ccx * caz
+    cbz = ccx * cay - ccy * cax
+    lx = r * cphi
+    ly = r * sphi
+    vx = lx * cax + ly * cbx + z * ccx
+    vy = lx * cay + ly * cby + z * ccy
+    vz = lx * caz + ly * cbz + z * ccz
+    hwo = vx * ox + vy * oy + vz * oz
+    wx = 2.0 * hwo * vx - ox if hl else vx
+    wy = 2.0 * hwo * vy - oy if hl else vy
+    wz = 2.0 * hwo * vz - oz if hl else vz
+    mi = wx * cnx + wy * cny + wz * cnz
+    fold = (mi < 0.0) if hl else (tr & ((mi > 0.0) != tir))
+    wx = wx - 2.0 * mi * cnx if fold else wx
+    wy = wy - 2.0 * mi * cny if fold else wy
+    wz = wz - 2.0 * mi * cnz if fold else wz
+    inv = rsqrt(wx * wx + wy * wy + wz * wz)
+    return wx * inv, wy * inv, wz * inv
+
+
+@numba.njit(**_inline)
 def _sample_vec(has_transmit, has_aniso, kind, nx, ny, nz, tx, ty, tz, spb, spt, iq, exq, ie, wox, woy, woz,
                 u1, u2, wix, wiy, wiz):
     """Every lobe kind in one branch-free formula (see the section comment)."""
@@ -1971,27 +1997,8 @@ def _sample_vec(has_transmit, has_aniso, kind, nx, ny, nz, tx, ty, tz, spb, spt,
             ccx = dx if tr else ccx
             ccy = dy if tr else ccy
             ccz = dz if tr else ccz
-        cbx = ccy * caz - ccz * cay
-        cby = ccz * cax - ccx * caz
-        cbz = ccx * cay - ccy * cax
-        lx = r * cphi
-        ly = r * sphi
-        vx = lx * cax + ly * cbx + z * ccx
-        vy = lx * cay + ly * cby + z * ccy
-        vz = lx * caz + ly * cbz + z * ccz
-        hwo = vx * ox + vy * oy + vz * oz
-        wx = 2.0 * hwo * vx - ox if hl else vx
-        wy = 2.0 * hwo * vy - oy if hl else vy
-        wz = 2.0 * hwo * vz - oz if hl else vz
-        mi = wx * cnx + wy * cny + wz * cnz
-        fold = (mi < 0.0) if hl else (tr & ((mi > 0.0) != tir))
-        wx = wx - 2.0 * mi * cnx if fold else wx
-        wy = wy - 2.0 * mi * cny if fold else wy
-        wz = wz - 2.0 * mi * cnz if fold else wz
-        inv = rsqrt(wx * wx + wy * wy + wz * wz)
-        wix[k] = wx * inv
-        wiy[k] = wy * inv
-        wiz[k] = wz * inv
+        wix[k], wiy[k], wiz[k] = _frame_direction(hl, tr, tir, r, z, cphi, sphi, cax, cay, caz, ccx, ccy, ccz,
+                                                  cnx, cny, cnz, ox, oy, oz)
 
 
 @numba.njit(**_jit)
@@ -2339,28 +2346,12 @@ def _sample_fused_face(face, wd, td, wh, qh, pos, fnx, fny, fnz, wox, woy, woz, 
         ra = min(max(-lg * inv_q, 0.0), 1.0) if hl else v1
         r = sqrt_fast(ra)
         z = sqrt_fast(max(0.0, 1.0 - ra))
-        cbx = cny * caz - cnz * cay
-        cby = cnz * cax - cnx * caz
-        cbz = cnx * cay - cny * cax
-        lx = r * cphi
-        ly = r * sphi
-        vx = lx * cax + ly * cbx + z * cnx
-        vy = lx * cay + ly * cby + z * cny
-        vz = lx * caz + ly * cbz + z * cnz
-        hwo = vx * ox + vy * oy + vz * oz
-        wx = 2.0 * hwo * vx - ox if hl else vx
-        wy = 2.0 * hwo * vy - oy if hl else vy
-        wz = 2.0 * hwo * vz - oz if hl else vz
-        mi = wx * cnx + wy * cny + wz * cnz
-        fold = (mi < 0.0) if hl else False
-        wx = wx - 2.0 * mi * cnx if fold else wx
-        wy = wy - 2.0 * mi * cny if fold else wy
-        wz = wz - 2.0 * mi * cnz if fold else wz
-        inv = rsqrt(wx * wx + wy * wy + wz * wz)
+        dx, dy, dz = _frame_direction(hl, False, False, r, z, cphi, sphi, cax, cay, caz, cnx, cny, cnz, cnx, cny,
+                                      cnz, ox, oy, oz)
         none = slot < 0
-        wix[k] = _pick(on, 0.0 if none else wx * inv, wix[k])
-        wiy[k] = _pick(on, 0.0 if none else wy * inv, wiy[k])
-        wiz[k] = _pick(on, 1.0 if none else wz * inv, wiz[k])
+        wix[k] = _pick(on, 0.0 if none else dx, wix[k])
+        wiy[k] = _pick(on, 0.0 if none else dy, wiy[k])
+        wiz[k] = _pick(on, 1.0 if none else dz, wiz[k])
         lobe[k] = _pick(on, slot, lobe[k])
 
 
