@@ -1301,37 +1301,52 @@ def _exp2f(t):
 
 
 @numba.njit(**_jit)
+def fused_takes(F, slot_row, slot_frame):
+    """Whether the fused paths (eval, pdf, one-pass sampling) hold a shared lobe set: per face a diffuse
+    and at most FUSED_G isotropic highlights on one frame, nothing transmitted."""
+    for face in range(2):
+        frame = -1
+        count = 0
+        for slot in range(L.SLOTS_PER_FACE):
+            r = slot_row[face * L.SLOTS_PER_FACE + slot]
+            if r < 0 or _SLOT_KIND[slot] == L.KIND_DIFFUSE:
+                continue
+            fr = slot_frame[face * L.SLOTS_PER_FACE + slot]
+            if (_SLOT_KIND[slot] != L.KIND_HIGHLIGHT or F[r + L.F_P_T, 0] != F[r + L.F_P_B, 0] or count == FUSED_G
+                    or (frame >= 0 and fr != frame)):
+                return False
+            frame = fr
+            count += 1
+    return True
+
+
+@numba.njit(**_jit)
 def fused_plan(F, slot_row, slot_frame, norm_tab):
     """(n_l, constants (2, _FC), tables) of the fused path for a shared float32 lobe set; n_l = −1 where
-    the path does not apply. ``tables[(face·n_x + j)·2G + l]`` holds lobe l's row of the normalization
-    table at cell j, ``+ G`` its difference to cell j + 1."""
+    the path does not apply (:func:`fused_takes`). ``tables[(face·n_x + j)·2G + l]`` holds lobe l's row of
+    the normalization table at cell j, ``+ G`` its difference to cell j + 1."""
     n_x = norm_tab.shape[1]
     G = FUSED_G
     consts = np.zeros((2, _FC), dtype=np.float32)
     tab = np.zeros(2 * n_x * 2 * G, dtype=np.float32)
+    if not fused_takes(F, slot_row, slot_frame):
+        return -1, consts, tab
     n_l = 0
     for face in range(2):
         sgn = 1.0 if face == 0 else -1.0
-        frame = -1
         count = 0
         for slot in range(L.SLOTS_PER_FACE):
             s = face * L.SLOTS_PER_FACE + slot
             r = slot_row[s]
             if r < 0:
                 continue
-            kind = _SLOT_KIND[slot]
             fr = slot_frame[s]
-            if kind == L.KIND_DIFFUSE:
+            if _SLOT_KIND[slot] == L.KIND_DIFFUSE:
                 for a in range(3):
                     consts[face, a] = sgn * F[fr + a, 0]
                     consts[face, 3 + a] = F[r + a, 0]
                     consts[face, 6 + a] = F[r + 3 + a, 0]
                 continue
-            if kind != L.KIND_HIGHLIGHT or F[r + L.F_P_T, 0] != F[r + L.F_P_B, 0] or count == G:
-                return -1, consts, tab
-            if frame >= 0 and fr != frame:
-                return -1, consts, tab
-            frame = fr
             for a in range(3):
                 consts[face, 9 + a] = sgn * F[fr + a, 0]
             p = F[r + L.F_P_T, 0]
@@ -2387,7 +2402,7 @@ def sample_directions(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab,
     (the tracer's images are the same whatever the batch partition and thread count)."""
     stride = 1 if F.shape[1] > 1 else 0
     n = wox.size
-    one_pass = stride == 0 and F.dtype == np.float32 and fused_plan(F, slot_row, slot_frame, norm_tab)[0] >= 0
+    one_pass = stride == 0 and F.dtype == np.float32 and fused_takes(F, slot_row, slot_frame)
 
     def run(Fc, ins, outs):
         if one_pass:
