@@ -66,6 +66,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+import numba
 import numpy as np
 
 from usdsmits.errors import SmitsError
@@ -133,7 +134,9 @@ def _check(name, kind, value, low, high, low_inclusive):
             raise SmitsError(f"{label}: expected 0 or 1, got {value!r}")
         return arr.astype(bool)
     try:
-        arr = np.asarray(value, dtype=np.float64)
+        arr = np.asarray(value)
+        if arr.dtype != np.float32:           # float32 arrays (bake rows) are kept as they are
+            arr = np.asarray(arr, dtype=np.float64)
     except (TypeError, ValueError):
         raise SmitsError(f"{label}: expected a number, got {value!r}") from None
     if kind == "color":
@@ -143,6 +146,10 @@ def _check(name, kind, value, low, high, low_inclusive):
             raise SmitsError(f"{label}: expected an RGB color (3,) or (N, 3), got shape {arr.shape}")
     elif arr.ndim > 1:
         raise SmitsError(f"{label}: expected a scalar or an (N,) array, got shape {arr.shape}")
+    if arr.size >= _COMPILED_CHECK_SIZE and not _first_problem(
+            arr.reshape(-1), -_INF if low is None else float(low), _INF if high is None else float(high),
+            bool(low_inclusive)):
+        return arr                            # one compiled pass found nothing to report
     if not np.all(np.isfinite(arr)):
         bad = "NaN" if np.any(np.isnan(arr)) else "an infinite value"
         raise SmitsError(f"{label}: {bad} is not allowed")
@@ -159,6 +166,27 @@ def _check(name, kind, value, low, high, low_inclusive):
     return arr
 
 
+#: Arrays of at least this many values are checked by :func:`_first_problem` (small ones by numpy).
+_COMPILED_CHECK_SIZE = 4096
+
+
+@numba.njit(cache=True, nogil=True)
+def _first_problem(flat, low, high, low_inclusive):
+    """True when some value is NaN, infinite, below ``low`` (at or below when not
+    ``low_inclusive``) or above ``high``: the checks :func:`_check` reports, in one pass (blocks
+    of 4096 values without branches, so that they vectorize)."""
+    n = flat.size
+    for i0 in range(0, n, 4096):
+        good = True
+        for i in range(i0, min(n, i0 + 4096)):
+            x = flat[i]
+            # NaN and infinities fail x - x == 0; NaN fails every comparison
+            good &= (x - x == 0.0) & ((x >= low) if low_inclusive else (x > low)) & (x <= high)
+        if not good:
+            return True
+    return False
+
+
 @dataclass(frozen=True)
 class PreviewSurfaceParams:
     """UsdPreviewSurface inputs that shape its reflection, with the spec's fallbacks.
@@ -171,6 +199,8 @@ class PreviewSurfaceParams:
     clearcoat, clearcoatRoughness, opacity, opacityThreshold, occlusion in
     [0, 1]; ior > 0; useSpecularWorkflow 0 or 1. ``normal`` and
     ``displacement`` are geometry: pass the shading normal to the functions.
+    float32 arrays are kept in float32 (a bake's texel rows); everything else
+    is stored in float64, and :meth:`broadcast` gives float64 in every case.
 
     >>> PreviewSurfaceParams(roughness=[0.1, 0.5]).n_points
     2
@@ -214,7 +244,8 @@ class PreviewSurfaceParams:
         out = {}
         for name, kind, *_ in _FIELDS:
             shape = (n, 3) if kind == "color" else (n,)
-            out[name] = np.broadcast_to(getattr(self, name), shape)
+            v = getattr(self, name)
+            out[name] = np.broadcast_to(v.astype(np.float64) if v.dtype == np.float32 else v, shape)
         return out
 
     def replace(self, **changes) -> "PreviewSurfaceParams":

@@ -318,9 +318,21 @@ def test_tiles_in_memory_equal_their_files(ball, tmp_path):
         assert np.array_equal(am[key].view(np.uint32), ad[key].view(np.uint32)), key
 
 
-def test_compiled_constant_rule_is_conversions():
-    from usdsmits.bake.job import _is_constant
-    from usdsmits.conversion import _is_constant as ref
+def _constant_by_numpy(a, tol):
+    """The constant rule written out in numpy (the reference of the compiled one): every row within
+    ``tol`` x max(1, |first row|) of the first row in float64, NaN never constant."""
+    a = np.asarray(a, np.float64)
+    if a.ndim == 0 or a.shape[0] <= 1:
+        return True
+    a0 = a[0]
+    t = tol * np.maximum(1.0, np.abs(a0))
+    return bool(np.all(a.max(axis=0) - a0 <= t) and np.all(a0 - a.min(axis=0) <= t))
+
+
+def test_compiled_constant_rule():
+    from usdsmits.conversion import _is_constant
+
+    ref = _constant_by_numpy
 
     rng = np.random.default_rng(3)
     cases = [np.full(50, 0.3), np.full((40, 3), [0.1, 2.0, -5.0]), np.zeros((1, 3)), np.zeros(0)]
@@ -335,6 +347,8 @@ def test_compiled_constant_rule_is_conversions():
     first_nan = np.full(10, 0.2)
     first_nan[0] = np.nan
     cases += [nan, first_nan, np.full(8, np.inf), rng.random(100), rng.random((100, 3)).astype(np.float32)]
+    cases += [np.broadcast_to(np.float32([0.25, 3.0, 1.0]), (64, 3)), np.broadcast_to(np.float64(np.nan), (9,)),
+              rng.random(40) > 2.0, np.arange(6) > 2]
     for a in cases:
         for tol in (1e-6, 0.0, 1e-3):
             assert _is_constant(a, tol) == ref(a, tol), (a, tol)

@@ -32,6 +32,7 @@ import os
 import time
 import warnings
 
+import numba
 import numpy as np
 
 from usdsmits.conversion_report import ConversionReport, MaterialReport, TargetReport, converter_version
@@ -118,21 +119,66 @@ def _graph_textures(graph):
     return files, names
 
 
+@numba.njit(cache=True, nogil=True)
+def _rows_match_first(a, tol):
+    """Every row of ``a`` (N, C) within ``tol * max(1, |first row|)`` of the first row, per column,
+    in float64; stops at the first row that is not (NaN anywhere: not constant)."""
+    n, c = a.shape
+    a0 = np.empty(c, np.float64)
+    t = np.empty(c, np.float64)
+    for k in range(c):
+        a0[k] = np.float64(a[0, k])
+        t[k] = tol * max(1.0, abs(a0[k]))
+        if not (t[k] >= 0.0):
+            return False
+    for i in range(1, n):
+        for k in range(c):
+            x = np.float64(a[i, k])
+            if not (x - a0[k] <= t[k] and a0[k] - x <= t[k]):
+                return False
+    return True
+
+
+@numba.njit(cache=True, nogil=True)
+def _repeats_first_row(bits, c):
+    """The flat integer view ``bits`` of C-ordered rows of ``c`` values: every row bit for bit the
+    first (each value equals the one ``c`` before it), checked in blocks that vectorize."""
+    n = bits.size
+    for j0 in range(c, n, 4096):
+        same = True
+        for j in range(j0, min(n, j0 + 4096)):
+            same &= bits[j] == bits[j - c]
+        if not same:
+            return False
+    return True
+
+
 def _is_constant(a, tol=1e-6):
-    """Every row within ``tol`` × max(1, |first row|) of the first row (NaN: not constant); by the
-    per-column extremes, without temporaries the size of ``a``."""
+    """Every row within ``tol`` × max(1, |first row|) of the first row (NaN: not constant), in
+    float64, in compiled passes that stop at the first block that differs (a varying texture is
+    usually told apart in its first texels): rows that repeat the first bit for bit (a constant
+    texture) are found by an integer pass that vectorizes, the others by the tolerance pass. Rows
+    broadcast from one (stride 0) are compared once."""
     a = np.asarray(a)
-    if a.dtype.kind not in "fc":
-        a = a.astype(np.float64)
     if a.ndim == 0 or a.shape[0] <= 1:
         return True
-    a0 = a[0].astype(np.float64)
-    t = tol * np.maximum(1.0, np.abs(a0))
-    return bool(np.all(a.max(axis=0).astype(np.float64) - a0 <= t) and np.all(a0 - a.min(axis=0).astype(np.float64) <= t))
+    if a.strides[0] == 0:
+        a = a[:2]
+    if a.dtype not in (np.float32, np.float64):
+        a = a.astype(np.float64)
+    rows = a.reshape(a.shape[0], -1)
+    if not _rows_match_first(rows[:2], float(tol)):
+        return False                          # the second row already differs (or a NaN in the first two)
+    if a.flags.c_contiguous and np.all(np.isfinite(rows[0])):
+        bits = a.reshape(-1).view(np.uint32 if a.dtype == np.float32 else np.uint64)
+        if _repeats_first_row(bits, rows.shape[1]):
+            return True
+    return bool(_rows_match_first(rows, float(tol)))
 
 
 def _first(a):
-    a = np.asarray(a, dtype=np.float64)
+    """The first row of a field value as a constant (a float or a tuple of floats)."""
+    a = np.asarray(a)
     if a.ndim == 0:
         return float(a)
     v = a[0]
@@ -520,7 +566,7 @@ def _split_params(params, name, key_prefix, res, baker, color_fields):
     consts, textures = {}, {}
     for field_name, v in _fields(params):
         is_color = field_name in color_fields
-        arr = None if isinstance(v, str) else np.asarray(v, dtype=np.float64)
+        arr = None if isinstance(v, str) else np.asarray(v)     # as it is: float32 bake rows stay float32
         per_point = bool(res) and arr is not None and (
             arr.ndim == 2 or (arr.ndim == 1 and not is_color and arr.shape[0] > 1))
         if per_point and not _is_constant(arr):
@@ -565,8 +611,8 @@ def _preview_outputs(params, name, res, baker, normal_path, varname="st"):
             # one workflow per material: metallic-workflow texels become specular-workflow ones
             # (F0 = the metal color, no diffuse); reported
             metal = wf == 0
-            dc = np.asarray(params.diffuse_color, np.float64).copy()
-            spec = np.asarray(params.specular_color, np.float64).copy()
+            dc = np.array(params.diffuse_color)
+            spec = np.array(params.specular_color)
             spec[metal] = dc[metal]
             dc[metal] = 0.0
             params = params.replace(use_specular_workflow=np.ones_like(wf), diffuse_color=dc, specular_color=spec,

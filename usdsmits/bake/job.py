@@ -81,6 +81,7 @@ import numba
 import numpy as np
 
 from usdsmits.bake.products import AO_DISTANCE, SUPERSAMPLE, check_products
+from usdsmits.conversion import _is_constant
 from usdsmits.errors import SmitsError
 
 __all__ = ["BakeSettings", "BakeReport", "bake", "merge", "standin_path", "TILE_TEXELS", "MAX_RESOLUTION"]
@@ -820,16 +821,29 @@ class _TextureWriter:
         img = dilate(img, mask, default_padding((t.width, t.height)))
         if png:
             data = np.clip(np.round(img * 255.0), 0, 255).astype(np.uint8)
-            spec = oiio.ImageSpec(t.width, t.height, img.shape[2], oiio.UINT8)
+            fmt = oiio.UINT8
+        elif key == "normal":
+            data, fmt = img, oiio.FLOAT
         else:
-            data = np.ascontiguousarray(img, np.float32)
-            spec = oiio.ImageSpec(t.width, t.height, img.shape[2], oiio.FLOAT if key == "normal" else oiio.HALF)
+            # half in numpy (round to nearest even, as OpenEXR's half does: the same bits) is cheaper
+            # than OpenImageIO's conversion; values beyond the half range become inf either way
+            with np.errstate(over="ignore"):
+                data = img.astype(np.float16)
+            fmt = oiio.HALF
+        spec = oiio.ImageSpec(t.width, t.height, img.shape[2], fmt)
+        if not png:
             spec.attribute("compression", "zip")
-        buf = oiio.ImageBuf(spec)
-        buf.set_pixels(oiio.ROI(), np.ascontiguousarray(data))
         tmp = f"{path[:-len(ext)]}.tmp{os.getpid()}{ext}"
-        if not buf.write(tmp):
-            raise SmitsError(f"{path}: cannot write texture: {buf.geterror()}")
+        out = oiio.ImageOutput.create(tmp)
+        ok = out is not None and out.open(tmp, spec)
+        if ok:
+            ok = out.write_image(np.ascontiguousarray(data))
+            ok = out.close() and ok
+        if not ok:
+            err = (out.geterror() if out is not None else "") or oiio.geterror()
+            if os.path.exists(tmp):
+                os.remove(tmp)
+            raise SmitsError(f"{path}: cannot write texture: {err}")
         os.replace(tmp, path)
         self.written.append(path)
         if self.tx:
@@ -845,26 +859,6 @@ class _TextureWriter:
 
 
 @numba.njit(cache=True, nogil=True)
-def _rows_match_first(a, tol):
-    """Every row of ``a`` (N, C) within ``tol * max(1, |first row|)`` of the first row, per column,
-    in float64; stops at the first row that is not (NaN anywhere: not constant)."""
-    n, c = a.shape
-    a0 = np.empty(c, np.float64)
-    t = np.empty(c, np.float64)
-    for k in range(c):
-        a0[k] = np.float64(a[0, k])
-        t[k] = tol * max(1.0, abs(a0[k]))
-        if not (t[k] >= 0.0):
-            return False
-    for i in range(1, n):
-        for k in range(c):
-            x = np.float64(a[i, k])
-            if not (x - a0[k] <= t[k] and a0[k] - x <= t[k]):
-                return False
-    return True
-
-
-@numba.njit(cache=True, nogil=True)
 def _rows_identical(bits):
     """Every row of the (N, C) integer view ``bits`` equal to the first (bit for bit)."""
     n, c = bits.shape
@@ -873,19 +867,6 @@ def _rows_identical(bits):
             if bits[i, k] != bits[0, k]:
                 return False
     return True
-
-
-def _is_constant(a, tol=1e-6):
-    """:func:`usdsmits.conversion._is_constant`'s rule (every row within ``tol`` x max(1, |first
-    row|) of the first row; NaN: not constant) in one compiled pass that stops at the first row
-    that differs (a varying texture is usually told apart in its first texels)."""
-    a = np.asarray(a)
-    if a.ndim == 0 or a.shape[0] <= 1:
-        return True
-    if a.dtype not in (np.float32, np.float64):
-        from usdsmits.conversion import _is_constant as slow
-        return slow(a, tol)
-    return bool(_rows_match_first(a.reshape(a.shape[0], -1), float(tol)))
 
 
 def _constants_folded(arrays, count, colors=()):
