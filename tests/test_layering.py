@@ -287,20 +287,25 @@ def _point(stack, i):
     return Stack(layers)
 
 
+@pytest.mark.parametrize("stack_normal", [True, False])
 @pytest.mark.parametrize("seed", range(6))
-def test_collapse_is_pointwise(seed):
+def test_collapse_is_pointwise(seed, stack_normal):
     """A point's collapsed lobes depend only on that point: collapsing points one at a time gives
-    the lobes of collapsing them together (slots a point has no lobe in are black there)."""
+    the lobes of collapsing them together (slots a point has no lobe in are black there). Without
+    a stack normal, layers without their own normals share one frame input for all points while
+    their rotation varies."""
     rng = np.random.default_rng(100 + seed)
     P = 9
     stack = _varying_stack(rng, 2 + seed, P)
     normal = rng.normal(scale=0.3, size=(P, 3)) + [0, 0, 1]
+    if not stack_normal:
+        normal = np.array([0.0, 0.0, 1.0])
     together = stack.collapse(normal=normal, dtype=np.float64)
     wo = _directions(3, P, lower=True)
     wi = _directions(4, P, lower=True)
     f_together = us.eval_bsdf(together, wo, wi)
     for i in range(P):
-        alone = _point(stack, i).collapse(normal=normal[i], dtype=np.float64)
+        alone = _point(stack, i).collapse(normal=normal if normal.ndim == 1 else normal[i], dtype=np.float64)
         for s in range(L.N_SLOTS):
             if alone.slot_row[s] >= 0:
                 assert together.slot_row[s] >= 0

@@ -757,6 +757,36 @@ def _check_vectors(buf, off, sizes, meta, entries):
     return 0, -1
 
 
+#: A frame's inputs as bits: the normal, the tangent, the diffuse normal (or a marker: none).
+_KEY = 9
+
+
+@numba.njit(**_inline)
+def _frame_key(bits, off, strd, e_n, e_t, e_d, i, key):
+    """The raw normal, tangent and diffuse normal (entries ``e_n``, ``e_t``, ``e_d``; ``e_d``
+    −1: none) at point ``i`` as the bits of their float64 components (``bits``: the buffer
+    viewed as int64), into ``key``: equal keys give equal frames, bit for bit."""
+    o = off[e_n] + strd[e_n] * i
+    key[0], key[1], key[2] = bits[o], bits[o + 1], bits[o + 2]
+    o = off[e_t] + strd[e_t] * i
+    key[3], key[4], key[5] = bits[o], bits[o + 1], bits[o + 2]
+    if e_d >= 0:
+        o = off[e_d] + strd[e_d] * i
+        key[6], key[7], key[8] = bits[o], bits[o + 1], bits[o + 2]
+    else:
+        # not the bits of a finite float64 (vectors are checked finite): no diffuse normal
+        key[6] = key[7] = key[8] = -1
+
+
+@numba.njit(**_inline)
+def _same_key(key, keys, at):
+    """``key`` equals the key at ``keys[at:]``."""
+    for q in range(_KEY):
+        if keys[at + q] != key[q]:
+            return False
+    return True
+
+
 @numba.njit(**_jit)
 def _collapse_loop(buf_, off_, strd_, sizes_, modes, P, F_, alive, memo_, W_, LA_, C_, st_, vec_, cached_live_,
                    X_, XI_, front_only):
@@ -816,14 +846,23 @@ def _collapse_loop(buf_, off_, strd_, sizes_, modes, P, F_, alive, memo_, W_, LA
                 if cat >= CAT_TS:
                     rec[cat, R_CF] = exponent_to_cone(rec[cat, R_FP])
 
+    # frames are a pure function of their inputs' values (the raw normal, tangent and diffuse
+    # normal, the rotation): a layer whose inputs at this point are bit for bit those it was
+    # last given keeps the frame in its records, and one whose inputs are the last computed
+    # frame's (layers given equal arrays, a bake's per-texel copies of one tangent) takes it
+    bits = buf_.view(np.int64)
+    layer_key = np.zeros(n_layers * _KEY, dtype=np.int64)
+    key = np.zeros(_KEY, dtype=np.int64)
+    last_key = np.zeros(_KEY, dtype=np.int64)
+    last_angle = 0.0
+    has_last = False
+    layer_angle_of = np.zeros(n_layers)
+    nx = ny = nz = dnx = dny = dnz = tx = ty = tz = dtx = dty = dtz = 0.0
     for i in range(P):
         if i == 0 or stack_varies:
             n0x, n0y, n0z = _unit3(buf, off, strd, e_n, i)
             t0x, t0y, t0z = _unit3(buf, off, strd, e_t, i)
         front, back, tmp = _FRONT, _BACK, _TMP
-        fk_n = fk_t = fk_d = -10  # the frame inputs last computed at this point (entry positions)
-        fk_a = 0.0
-        nx = ny = nz = dnx = dny = dnz = tx = ty = tz = dtx = dty = dtz = 0.0
         pool = 0
         for l in range(n_layers):
             e0 = l * E
@@ -844,42 +883,46 @@ def _collapse_loop(buf_, off_, strd_, sizes_, modes, P, F_, alive, memo_, W_, LA
                 for cat in range(N_CATS):
                     for f in range(R_SCRATCH, N_REC):
                         rec[cat, f] = np.nan
-                need_frames = True
-            else:
-                need_frames = vary_frames[l] or not framed[l]
-            if need_frames:
-                # layers often share their frame inputs (the same arrays): reuse the last frame
-                e = e0 + LB.E_NORMAL
-                k_n = off[e] + strd[e] * i if sizes[e] > 0 else -1
-                e = e0 + LB.E_TANGENT
-                k_t = off[e] + strd[e] * i if sizes[e] > 0 else -2
-                e = e0 + LB.E_DIFFUSE_NORMAL
-                k_d = off[e] + strd[e] * i if sizes[e] > 0 else -3
+            new_frames = False
+            if vary_params[l] or vary_frames[l] or not framed[l]:
+                # (a layer's rotation is one of its parameters)
                 angle = layer_angle(buf, off, strd, e0, i if vary_params[l] else 0)
-                if k_n != fk_n or k_t != fk_t or k_d != fk_d or angle != fk_a:
-                    fk_n, fk_t, fk_d, fk_a = k_n, k_t, k_d, angle
-                    if k_n >= 0:
-                        nx, ny, nz = _unit3(buf, off, strd, e0 + LB.E_NORMAL, i)
-                    else:
-                        nx, ny, nz = n0x, n0y, n0z
-                    if k_t >= 0:
-                        t_x, t_y, t_z = _unit3(buf, off, strd, e0 + LB.E_TANGENT, i)
-                    else:
-                        t_x, t_y, t_z = t0x, t0y, t0z
-                    tx, ty, tz = orthonormal_tangent(nx, ny, nz, t_x, t_y, t_z, angle)
-                    if k_d >= 0 and k_d == k_n and angle == 0.0:
-                        # the layer's diffuse normal is its normal (the same array)
-                        dnx, dny, dnz = nx, ny, nz
-                        dtx, dty, dtz = tx, ty, tz
-                    elif k_d >= 0:
-                        dnx, dny, dnz = _unit3(buf, off, strd, e0 + LB.E_DIFFUSE_NORMAL, i)
-                        dtx, dty, dtz = orthonormal_tangent(dnx, dny, dnz, t_x, t_y, t_z, 0.0)
-                    else:
-                        dnx, dny, dnz = nx, ny, nz
-                        dtx, dty, dtz = tx, ty, tz
-                set_frames(rec, nx, ny, nz, tx, ty, tz, dnx, dny, dnz, dtx, dty, dtz)
-                if not vary_params[l]:
+                e_ln, e_lt, e_ld = e0 + LB.E_NORMAL, e0 + LB.E_TANGENT, e0 + LB.E_DIFFUSE_NORMAL
+                own_n, own_t, own_d = sizes[e_ln] > 0, sizes[e_lt] > 0, sizes[e_ld] > 0
+                _frame_key(bits, off, strd, e_ln if own_n else e_n, e_lt if own_t else e_t, e_ld if own_d else -1,
+                           i, key)
+                if not framed[l] or angle != layer_angle_of[l] or not _same_key(key, layer_key, l * _KEY):
+                    if not has_last or angle != last_angle or not _same_key(key, last_key, 0):
+                        if own_n:
+                            nx, ny, nz = _unit3(buf, off, strd, e_ln, i)
+                        else:
+                            nx, ny, nz = n0x, n0y, n0z
+                        if own_t:
+                            t_x, t_y, t_z = _unit3(buf, off, strd, e_lt, i)
+                        else:
+                            t_x, t_y, t_z = t0x, t0y, t0z
+                        tx, ty, tz = orthonormal_tangent(nx, ny, nz, t_x, t_y, t_z, angle)
+                        if own_d and angle == 0.0 and key[6] == key[0] and key[7] == key[1] and key[8] == key[2]:
+                            # the layer's diffuse normal is its normal (the same values)
+                            dnx, dny, dnz = nx, ny, nz
+                            dtx, dty, dtz = tx, ty, tz
+                        elif own_d:
+                            dnx, dny, dnz = _unit3(buf, off, strd, e_ld, i)
+                            dtx, dty, dtz = orthonormal_tangent(dnx, dny, dnz, t_x, t_y, t_z, 0.0)
+                        else:
+                            dnx, dny, dnz = nx, ny, nz
+                            dtx, dty, dtz = tx, ty, tz
+                        for q in range(_KEY):
+                            last_key[q] = key[q]
+                        last_angle = angle
+                        has_last = True
+                    set_frames(rec, nx, ny, nz, tx, ty, tz, dnx, dny, dnz, dtx, dty, dtz)
+                    for q in range(_KEY):
+                        layer_key[l * _KEY + q] = key[q]
+                    layer_angle_of[l] = angle
                     framed[l] = True
+                    new_frames = True
+            if vary_params[l] or new_frames:
                 # the back face's transmitted highlights: η inverted
                 for cat in (CAT_TS, CAT_TR):
                     if cached_live[l, cat]:
