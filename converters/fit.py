@@ -1763,8 +1763,9 @@ def _mx_fit(src, model_name, lobes=None):
                _hl_scratch(desc), np.empty((6, _GLMU.size)), base_color, spec_color, f0, f90, sv, flags,
                *_albedo_tables(), mf._schlick_tables(),
                np.ascontiguousarray(np.broadcast_to(sc["coated"], (P,)), dtype=np.bool_),
-               np.empty((8, 8)), np.empty((9, _GLMU.size)), np.array([REFIT_RIDGE, REFIT_RIDGE_METAL]),
-               np.empty(3 * _GLMU.size + 16))
+               np.empty((8, 8)), np.empty((3, _GLMU.size)), np.array([REFIT_RIDGE, REFIT_RIDGE_METAL]),
+               np.empty(3 * _GLMU.size + 16), np.empty((REFIT_ROWS, REFIT_CHUNK)),
+               np.empty(REFIT_CHUNK, np.int64))
     out = dict(m=sv[:, 0], base_color=base_color, rough=sv[:, 1], eta=sv[:, 2], spec_color=spec_color, cw=sv[:, 3],
                coat_ior=sv[:, 4], gc=sv[:, 5], f90=f90, f0=f0, use_coat=sv[:, 6] > 0.5, spec_roughness=sv[:, 7],
                spec_ior=sv[:, 8], spec_weight=sv[:, 9])
@@ -2340,166 +2341,226 @@ def _solve2(r1, r2, a11, a12, a22, det):
     return (min(max((r1 * a22 - r2 * a12) / det, 0.0), 1.0), min(max((a11 * r2 - a12 * r1) / det, 0.0), 1.0))
 
 
-@_nb.njit(**_NJF)
-def _residual_channel(res, a, q, sn, Ed, c, mw, m, tw, xb, xs, z, fm):
-    """``res`` plus channel ``c``'s GL-weighted squared albedo residual of :func:`_refit_mixed`
-    (``mw`` = m·sw), added node by node."""
-    nmu = a.shape[0]
-    for n in range(nmu):
-        wn = q[1, n] * nmu
-        pred = (mw * (xb * (sn[0, n] - sn[1, n]) + sn[1, n] - z * sn[2, n] + fm * (1 - sn[0, n]))
-                + (1 - m) * (xs * Ed[n] + (1 - tw) * xb * (1 - Ed[n])))
-        res += wn * (pred - a[n, c]) ** 2
-    return res
+#: partly metallic points refitted side by side (:func:`_refit_mixed_chunk`): the kernel collects
+#: their inputs as it meets them and refits a chunk at a time, every loop over the chunk's points
+#: (independent: they vectorize, each point's sums in the order of one point at a time)
+REFIT_CHUNK = 128
+_NMU = _GLMU.size
+# rows of the chunk buffer (one column a point): source albedo a[n, c] (channel-major), the
+# Schlick nodes sn[r, n], the first iteration's F82 part per channel (the same for every candidate:
+# it starts from the fit's colors), the candidate's dielectric albedo and normal-matrix weights,
+# then one row per scalar
+_RA = 0
+_RSN = _RA + 3 * _NMU
+_RG = _RSN + 3 * _NMU
+_RED = _RG + 3 * _NMU
+_RPB = _RED + _NMU
+_RPS = _RPB + _NMU
+_RS = _RPS + _NMU
+(_R_ROUGH, _R_EAVG, _R_M, _R_TW, _R_ETA, _R_SW, _R_E, _R_W, _R_MW, _R_A11, _R_A12, _R_A22, _R_DET, _R_RES,
+ _R_OK, _R_BEST, _R_BE, _R_BW) = range(_RS, _RS + 18)
+_R_B0 = _RS + 18          # 3 rows each: the fit's colors, the iterate, its F82 part, the sums, the best
+_R_S0 = _R_B0 + 3
+_R_XB = _R_S0 + 3
+_R_XS = _R_XB + 3
+_R_Z = _R_XS + 3
+_R_FM = _R_Z + 3
+_R_R1 = _R_FM + 3
+_R_R2 = _R_R1 + 3
+_R_BB = _R_R2 + 3
+_R_BS = _R_BB + 3
+REFIT_ROWS = _R_BS + 3
 
 
 @_nb.njit(**_NJF)
-def _refit_mixed(a, q, sn, Ed, ET, cells, rough, eavg, m, tw, eta, sw, b, s, ridge, cb, cs, PB, PS, RH):
-    """A partly metallic point's (specular_ior, specular_weight, base_color, specular_color)
-    refitted to the source albedo ``a``: for each specular IOR and weight tried (in two stages: the
-    fit's own IOR and _REFIT_IORS at the fit's weight, then _REFIT_WEIGHTS at the best of those
-    IORs) per channel the linear least squares in (base color b, specular
-    color s) of m·sw·[b(E − E₅) + E₅ − z·E₆ + fms(1 − E)] + (1 − m)[s·E_d + (1 − tw)·b·(1 − E_d)]
-    (E_d the dielectric albedo at the IOR sw modulates; z, fms of the F82 tint, which is s, from
-    the previous iterate, two iterations), GL-weighted, ridge toward the fit; the least residual
-    wins. Returns (residual, IOR, weight) and the colors in ``b``, ``s``. ``cb``, ``cs`` (3), ``PB``, ``PS``
-    (GL nodes), ``RH`` (3, GL nodes): scratch."""
-    nmu = a.shape[0]
-    b0 = (b[0], b[1], b[2])
-    s0 = (s[0], s[1], s[2])
-    best = 1e300
-    be, bw = eta, sw
-    bb = (b[0], b[1], b[2])
-    bs = (s[0], s[1], s[2])
-    ni = len(_REFIT_IORS)
-    nw = len(_REFIT_WEIGHTS)
-    lam = ridge * nmu
-    # two stages: the IORs at the fit's own weight, then the weights at the best IOR
-    for k in range(ni + 1 + nw):
-        if k <= ni:
-            e = eta if k == ni else _REFIT_IORS[k]
-            w = sw
-        else:
-            e = be
-            w = _REFIT_WEIGHTS[k - ni - 1]
-            if w == sw:
-                # (the best IOR at the fit's own weight was the first stage's: the same residual
-                # again, which cannot be below the best)
-                continue
+def _chunk_albedos(ET, cells, RB, nb):
+    """Each point's dielectric albedo on the GL nodes (rows _RED) at its candidate's IOR (row _R_E)
+    as its weight (row _R_W) modulates it."""
+    for j in range(nb):
+        e = RB[_R_E, j]
         f0 = ((e - 1.0) / (e + 1.0)) ** 2
-        eta_eff = mf._nb_f0_to_ior(min(w * f0, 0.99999))
-        _diel_nodes(ET, cells, rough, eta_eff, Ed)
-        for c in range(3):
-            cb[c] = b0[c]
-            cs[c] = s0[c]
-        # the normal matrix is the same for every channel and iteration: made once per candidate
-        a11 = 0.0
-        a12 = 0.0
-        a22 = 0.0
-        for n in range(nmu):
-            wn = q[1, n] * nmu
-            pb = m * w * (sn[0, n] - sn[1, n]) + (1 - m) * (1 - tw) * (1 - Ed[n])
-            ps = (1 - m) * Ed[n]
+        eta_eff = mf._nb_f0_to_ior(min(RB[_R_W, j] * f0, 0.99999))
+        jr, fj, k, fk = mf._nb_diel_coords(ET.shape[1], ET.shape[2], RB[_R_ROUGH, j], eta_eff)
+        for n in range(_NMU):
+            RB[_RED + n, j] = mf._nb_diel_cell(ET, int(cells[0, n]), cells[1, n], jr, fj, k, fk)
+
+
+@_nb.njit(**_NJF)
+def _chunk_candidate(q, RB, nb, lam):
+    """Each point's candidate (rows _R_W, _RED) of :func:`_refit_mixed_chunk` fitted: its two
+    iterations (rows _R_XB, _R_XS the colors, _R_Z, _R_FM the F82 part of the last) and its residual
+    (row _R_RES), channel after channel."""
+    for j in range(nb):
+        RB[_R_MW, j] = RB[_R_M, j] * RB[_R_W, j]
+        RB[_R_A11, j] = 0.0
+        RB[_R_A12, j] = 0.0
+        RB[_R_A22, j] = 0.0
+    # the normal matrix is the same for every channel and iteration
+    for n in range(_NMU):
+        wn = q[1, n] * _NMU
+        for j in range(nb):
+            m = RB[_R_M, j]
+            ed = RB[_RED + n, j]
+            pb = RB[_R_MW, j] * (RB[_RSN + n, j] - RB[_RSN + _NMU + n, j]) + (1 - m) * (1 - RB[_R_TW, j]) * (1 - ed)
+            ps = (1 - m) * ed
             u = wn * pb
             v = wn * ps
-            PB[n] = u
-            PS[n] = v
-            a11 += u * pb
-            a12 += u * ps
-            a22 += v * ps
-        a11 += lam
-        a22 += lam
-        det = a11 * a22 - a12 * a12
-        if abs(det) < 1e-300:
-            det = 1e-300
-        res = 0.0
-        mw = m * w
-        for it in range(2):
-            # the three channels in one pass over the nodes (each channel's sums in the same order
-            # as channel by channel: independent chains)
-            z0, fm0 = _f82_moments(cb[0], cs[0], eavg)
-            z1, fm1 = _f82_moments(cb[1], cs[1], eavg)
-            z2, fm2 = _f82_moments(cb[2], cs[2], eavg)
-            r10 = 0.0
-            r20 = 0.0
-            r11 = 0.0
-            r21 = 0.0
-            r12 = 0.0
-            r22 = 0.0
-            if it == 0 and k <= ni:
-                # the first iteration starts from the fit's colors: at the fit's own weight (the
-                # first stage) its right-hand sides are the same for every IOR, made once
-                if k == 0:
-                    for n in range(nmu):
-                        s0n = sn[0, n]
-                        s1n = sn[1, n]
-                        s2n = sn[2, n]
-                        RH[0, n] = a[n, 0] - mw * (s1n - z0 * s2n + fm0 * (1 - s0n))
-                        RH[1, n] = a[n, 1] - mw * (s1n - z1 * s2n + fm1 * (1 - s0n))
-                        RH[2, n] = a[n, 2] - mw * (s1n - z2 * s2n + fm2 * (1 - s0n))
-                for n in range(nmu):
-                    u = PB[n]
-                    v = PS[n]
-                    rhs = RH[0, n]
-                    r10 += u * rhs
-                    r20 += v * rhs
-                    rhs = RH[1, n]
-                    r11 += u * rhs
-                    r21 += v * rhs
-                    rhs = RH[2, n]
-                    r12 += u * rhs
-                    r22 += v * rhs
+            RB[_RPB + n, j] = u
+            RB[_RPS + n, j] = v
+            RB[_R_A11, j] += u * pb
+            RB[_R_A12, j] += u * ps
+            RB[_R_A22, j] += v * ps
+    for j in range(nb):
+        a11 = RB[_R_A11, j] + lam
+        a22 = RB[_R_A22, j] + lam
+        RB[_R_A11, j] = a11
+        RB[_R_A22, j] = a22
+        det = a11 * a22 - RB[_R_A12, j] * RB[_R_A12, j]
+        RB[_R_DET, j] = 1e-300 if abs(det) < 1e-300 else det
+    for it in range(2):
+        for ch in range(3):
+            for j in range(nb):
+                RB[_R_R1 + ch, j] = 0.0
+                RB[_R_R2 + ch, j] = 0.0
+            if it == 0:
+                for n in range(_NMU):
+                    for j in range(nb):
+                        rhs = RB[_RA + ch * _NMU + n, j] - RB[_R_MW, j] * RB[_RG + ch * _NMU + n, j]
+                        RB[_R_R1 + ch, j] += RB[_RPB + n, j] * rhs
+                        RB[_R_R2 + ch, j] += RB[_RPS + n, j] * rhs
             else:
-                for n in range(nmu):
-                    u = PB[n]
-                    v = PS[n]
-                    s0n = sn[0, n]
-                    s1n = sn[1, n]
-                    s2n = sn[2, n]
-                    rhs = a[n, 0] - mw * (s1n - z0 * s2n + fm0 * (1 - s0n))
-                    r10 += u * rhs
-                    r20 += v * rhs
-                    rhs = a[n, 1] - mw * (s1n - z1 * s2n + fm1 * (1 - s0n))
-                    r11 += u * rhs
-                    r21 += v * rhs
-                    rhs = a[n, 2] - mw * (s1n - z2 * s2n + fm2 * (1 - s0n))
-                    r12 += u * rhs
-                    r22 += v * rhs
-            xb0, xs0 = _solve2(r10 + lam * b0[0], r20 + lam * s0[0], a11, a12, a22, det)
-            xb1, xs1 = _solve2(r11 + lam * b0[1], r21 + lam * s0[1], a11, a12, a22, det)
-            xb2, xs2 = _solve2(r12 + lam * b0[2], r22 + lam * s0[2], a11, a12, a22, det)
-            if it == 1:
-                # (only the last iteration's residual is compared) channel by channel; its terms are
-                # ≥ 0, so a partial sum already at the best cannot end below it: the rest is skipped
-                res = _residual_channel(res, a, q, sn, Ed, 0, mw, m, tw, xb0, xs0, z0, fm0)
-                res += lam * ((xb0 - b0[0]) ** 2 + (xs0 - s0[0]) ** 2)
-                if res >= best:
-                    break
-                res = _residual_channel(res, a, q, sn, Ed, 1, mw, m, tw, xb1, xs1, z1, fm1)
-                res += lam * ((xb1 - b0[1]) ** 2 + (xs1 - s0[1]) ** 2)
-                if res >= best:
-                    break
-                res = _residual_channel(res, a, q, sn, Ed, 2, mw, m, tw, xb2, xs2, z2, fm2)
-                res += lam * ((xb2 - b0[2]) ** 2 + (xs2 - s0[2]) ** 2)
-            cb[0], cb[1], cb[2] = xb0, xb1, xb2
-            cs[0], cs[1], cs[2] = xs0, xs1, xs2
-        if res < best:
-            best = res
-            be, bw = e, w
-            bb = (cb[0], cb[1], cb[2])
-            bs = (cs[0], cs[1], cs[2])
-    for c in range(3):
-        b[c] = bb[c]
-        s[c] = bs[c]
-    return best, be, bw
+                # (the F82 part of the first iterate's colors)
+                for j in range(nb):
+                    z, fm = _f82_moments(RB[_R_XB + ch, j], RB[_R_XS + ch, j], RB[_R_EAVG, j])
+                    RB[_R_Z + ch, j] = z
+                    RB[_R_FM + ch, j] = fm
+                for n in range(_NMU):
+                    for j in range(nb):
+                        s0n = RB[_RSN + n, j]
+                        rhs = RB[_RA + ch * _NMU + n, j] - RB[_R_MW, j] * (
+                            RB[_RSN + _NMU + n, j] - RB[_R_Z + ch, j] * RB[_RSN + 2 * _NMU + n, j]
+                            + RB[_R_FM + ch, j] * (1 - s0n))
+                        RB[_R_R1 + ch, j] += RB[_RPB + n, j] * rhs
+                        RB[_R_R2 + ch, j] += RB[_RPS + n, j] * rhs
+            for j in range(nb):
+                xb, xs = _solve2(RB[_R_R1 + ch, j] + lam * RB[_R_B0 + ch, j], RB[_R_R2 + ch, j] + lam * RB[_R_S0 + ch, j],
+                                 RB[_R_A11, j], RB[_R_A12, j], RB[_R_A22, j], RB[_R_DET, j])
+                RB[_R_XB + ch, j] = xb
+                RB[_R_XS + ch, j] = xs
+    # the last iteration's residual: one sum per point, the channels one after the other
+    for j in range(nb):
+        RB[_R_RES, j] = 0.0
+    for ch in range(3):
+        for n in range(_NMU):
+            wn = q[1, n] * _NMU
+            for j in range(nb):
+                s0n = RB[_RSN + n, j]
+                s1n = RB[_RSN + _NMU + n, j]
+                ed = RB[_RED + n, j]
+                xb = RB[_R_XB + ch, j]
+                pred = (RB[_R_MW, j] * (xb * (s0n - s1n) + s1n - RB[_R_Z + ch, j] * RB[_RSN + 2 * _NMU + n, j]
+                                        + RB[_R_FM + ch, j] * (1 - s0n))
+                        + (1 - RB[_R_M, j]) * (RB[_R_XS + ch, j] * ed + (1 - RB[_R_TW, j]) * xb * (1 - ed)))
+                RB[_R_RES, j] += wn * (pred - RB[_RA + ch * _NMU + n, j]) ** 2
+        for j in range(nb):
+            RB[_R_RES, j] += lam * ((RB[_R_XB + ch, j] - RB[_R_B0 + ch, j]) ** 2
+                                    + (RB[_R_XS + ch, j] - RB[_R_S0 + ch, j]) ** 2)
+
+
+@_nb.njit(**_NJF)
+def _chunk_keep(RB, nb):
+    """Each point's candidate becomes its best where it is valid (row _R_OK) and its residual is
+    below the best so far (the first of equal ones stays)."""
+    for j in range(nb):
+        if RB[_R_OK, j] != 0.0 and RB[_R_RES, j] < RB[_R_BEST, j]:
+            RB[_R_BEST, j] = RB[_R_RES, j]
+            RB[_R_BE, j] = RB[_R_E, j]
+            RB[_R_BW, j] = RB[_R_W, j]
+            for c in range(3):
+                RB[_R_BB + c, j] = RB[_R_XB + c, j]
+                RB[_R_BS + c, j] = RB[_R_XS + c, j]
+
+
+@_nb.njit(**_NJF)
+def _refit_mixed_chunk(q, ET, cells, RB, nb, ridge):
+    """The partly metallic points of a chunk (columns j < nb of RB: rows _RA the source albedo,
+    _RSN the Schlick nodes, _R_ROUGH … _R_SW, _R_B0, _R_S0 the fit's values) refitted to their
+    source albedo: for each specular IOR and weight tried (in two stages: _REFIT_IORS and the
+    fit's own IOR at the fit's weight, then _REFIT_WEIGHTS at the best of those IORs) per channel
+    the linear least squares in (base color b, specular color s) of
+    m·sw·[b(E − E₅) + E₅ − z·E₆ + fms(1 − E)] + (1 − m)[s·E_d + (1 − tw)·b·(1 − E_d)]
+    (E_d the dielectric albedo at the IOR sw modulates; z, fms of the F82 tint, which is s, from
+    the previous iterate, two iterations), GL-weighted, ridge toward the fit; the least residual
+    wins (the first of equal ones, in the order tried): rows _R_BE, _R_BW its IOR and weight,
+    _R_BB, _R_BS its colors."""
+    lam = ridge * _NMU
+    for j in range(nb):
+        for ch in range(3):
+            z, fm = _f82_moments(RB[_R_B0 + ch, j], RB[_R_S0 + ch, j], RB[_R_EAVG, j])
+            for n in range(_NMU):
+                RB[_RG + ch * _NMU + n, j] = (RB[_RSN + _NMU + n, j] - z * RB[_RSN + 2 * _NMU + n, j]
+                                             + fm * (1 - RB[_RSN + n, j]))
+            RB[_R_BB + ch, j] = RB[_R_B0 + ch, j]
+            RB[_R_BS + ch, j] = RB[_R_S0 + ch, j]
+        RB[_R_BEST, j] = 1e300
+        RB[_R_BE, j] = RB[_R_ETA, j]
+        RB[_R_BW, j] = RB[_R_SW, j]
+        RB[_R_OK, j] = 1.0
+    ni = len(_REFIT_IORS)
+    # the first stage: the IORs at the fit's own weight
+    for k in range(ni + 1):
+        for j in range(nb):
+            RB[_R_E, j] = RB[_R_ETA, j] if k == ni else _REFIT_IORS[k]
+            RB[_R_W, j] = RB[_R_SW, j]
+        _chunk_albedos(ET, cells, RB, nb)
+        _chunk_candidate(q, RB, nb, lam)
+        _chunk_keep(RB, nb)
+    # the second: the weights at the best IOR, a point's t-th candidate its t-th weight other than
+    # its own (the first stage had that one: the same residual again, which cannot be below the best)
+    for t in range(len(_REFIT_WEIGHTS)):
+        any_ok = False
+        for j in range(nb):
+            sw = RB[_R_SW, j]
+            cnt = 0
+            w_t = sw
+            for w in _REFIT_WEIGHTS:
+                if w != sw:
+                    if cnt == t:
+                        w_t = w
+                    cnt += 1
+            RB[_R_E, j] = RB[_R_BE, j]
+            RB[_R_W, j] = w_t
+            RB[_R_OK, j] = 1.0 if cnt > t else 0.0
+            any_ok = any_ok or cnt > t
+        if not any_ok:
+            break
+        _chunk_albedos(ET, cells, RB, nb)
+        _chunk_candidate(q, RB, nb, lam)
+        _chunk_keep(RB, nb)
+
+
+@_nb.njit(**_NJF)
+def _flush_mixed(q, ET, cells, RB, nb, ridge, pidx, out_base, out_spec, out_s):
+    """:func:`_refit_mixed_chunk` of the chunk's points, written to their rows of the fit's outputs
+    (``pidx``: the points): base and specular colors, specular IOR and weight."""
+    _refit_mixed_chunk(q, ET, cells, RB, nb, ridge)
+    for j in range(nb):
+        p = pidx[j]
+        for c in range(3):
+            out_base[p, c] = RB[_R_BB + c, j]
+            out_spec[p, c] = RB[_R_BS + c, j]
+        out_s[p, 8] = RB[_R_BE, j]
+        out_s[p, 9] = RB[_R_BW, j]
 
 
 @_nb.njit(**_NJF)
 def _nb_mx_fit(fb, ET, q, R, A, ii, L, model, Hp, Hq, Hc, He, Hi, Hf, order, Dp, Dq, metal_hint, metallic,
                transmission, single, mus, out_base, out_spec, out_f0, out_f90, out_s, flags, g2021, afx, alp0, alps,
-               TA, TB, ln_peak, ST, coated, lsq, nodes, ridges, tmp):
+               TA, TB, ln_peak, ST, coated, lsq, nodes, ridges, tmp, RB, pidx):
     """OpenPBR (``model`` 0) / Standard Surface (1) per point. ``single``, ``mus``: scratch
-    (:func:`_hl_scratch`, (6, GL nodes)), ``lsq`` (8, 8), ``nodes`` (9, GL nodes), ``tmp`` (GL nodes × 3 + 16);
+    (:func:`_hl_scratch`, (6, GL nodes)), ``lsq`` (8, 8), ``nodes`` (3, GL nodes), ``tmp`` (GL nodes × 3 + 16),
+    ``RB`` (REFIT_ROWS, REFIT_CHUNK), ``pidx`` (REFIT_CHUNK): the partly metallic refit's chunk
+    (:func:`_refit_mixed_chunk`);
     ``g2021`` … ``ln_peak``: :func:`_albedo_tables` (the source albedo of a point the refit reaches is
     made there, :func:`_albedo_point`); out_s columns: metalness, roughness, η, coat
     weight, coat IOR, coat roughness, coat used, OpenPBR specular roughness and IOR (the inverses
@@ -2511,6 +2572,8 @@ def _nb_mx_fit(fb, ET, q, R, A, ii, L, model, Hp, Hq, Hc, He, Hi, Hf, order, Dp,
     Dp, Dq, metal_hint, metallic = _unmanaged(Dp), _unmanaged(Dq), _unmanaged(metal_hint), _unmanaged(metallic)
     out_base, out_spec = _unmanaged(out_base), _unmanaged(out_spec)
     ST, coated, lsq, nodes = _unmanaged(ST), _unmanaged(coated), _unmanaged(lsq), _unmanaged(nodes)
+    RB, pidx = _unmanaged(RB), _unmanaged(pidx)
+    nmix = 0
     g2021, afx, TA, TB, tmp = _unmanaged(g2021), _unmanaged(afx), _unmanaged(TA), _unmanaged(TB), _unmanaged(tmp)
     out_f0, out_f90 = _unmanaged(out_f0), _unmanaged(out_f90)
     nmu = q.shape[1]
@@ -2693,14 +2756,32 @@ def _nb_mx_fit(fb, ET, q, R, A, ii, L, model, Hp, Hq, Hc, He, Hi, Hf, order, Dp,
             if m >= 1 - 1e-9:
                 sw_out = _refit_metal(a_p, q, nodes, eavg, max(sw_out, 1e-4), bcol, scol, lsq, ridges[1], x6, x3)
             else:
-                _, e_new, sw_out = _refit_mixed(a_p, q, nodes, _unmanaged(nodes[3]), ET, cells, rough, eavg, m,
-                                                min(max(transmission[p], 0.0), 0.999), s_ior, sw_out, bcol, scol,
-                                                ridges[0], x6[:3], x6[3:6], _unmanaged(nodes[4]),
-                                                _unmanaged(nodes[5]), _unmanaged(nodes[6:9]))
-                out_s[p, 8] = e_new
+                # a partly metallic point joins the chunk refitted side by side (_refit_mixed_chunk),
+                # which writes its colors, IOR and weight when the chunk is full or the points end
+                j = nmix
+                for n in range(nmu):
+                    for c in range(3):
+                        RB[_RA + c * _NMU + n, j] = a_p[n, c]
+                        RB[_RSN + c * _NMU + n, j] = nodes[c, n]
+                for c in range(3):
+                    RB[_R_B0 + c, j] = bcol[c]
+                    RB[_R_S0 + c, j] = scol[c]
+                RB[_R_ROUGH, j] = rough
+                RB[_R_EAVG, j] = eavg
+                RB[_R_M, j] = m
+                RB[_R_TW, j] = min(max(transmission[p], 0.0), 0.999)
+                RB[_R_ETA, j] = s_ior
+                RB[_R_SW, j] = sw_out
+                pidx[j] = p
+                nmix += 1
             _put3(out_base, p, (bcol[0], bcol[1], bcol[2]))
             _put3(out_spec, p, (scol[0], scol[1], scol[2]))
         out_s[p, 9] = sw_out
+        if nmix == REFIT_CHUNK:
+            _flush_mixed(q, ET, cells, RB, nmix, ridges[0], pidx, out_base, out_spec, out_s)
+            nmix = 0
+    if nmix > 0:
+        _flush_mixed(q, ET, cells, RB, nmix, ridges[0], pidx, out_base, out_spec, out_s)
 
 
 @_nb.njit(**_NJF)
