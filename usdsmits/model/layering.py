@@ -50,6 +50,7 @@ Public: :class:`Layer`, :class:`Stack`, :data:`CAPACITY`, :func:`merge_lobes`,
 from __future__ import annotations
 
 import math
+import threading
 import warnings
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -1062,12 +1063,14 @@ def _put_empty(s, i, F):
 
 
 @numba.njit(**_jit)
-def _collapse_points(buf, meta, comps, modes, P, like, front_only=False):
+def _collapse_points(buf, meta, comps, modes, P, like, front_only, scratch):
     """The per-point collapse (see :func:`_collapse`). Returns (F, full, n_rows, slot_row,
     slot_frame, face_normal, error, error_entry): the kernels' field array F (n_rows, P) in the
     dtype of ``like``, the full layout it was compacted from (its last rows hold the Fresnel
     exponents of transmitted highlights); error ≠ 0 means a bad vector or an exhausted record
-    pool (nothing else is valid then). ``front_only``: the back face's slots stay empty."""
+    pool (nothing else is valid then). ``front_only``: the back face's slots stay empty.
+    ``scratch``: a flat array of ``like``'s dtype of at least ``_FULL_ROWS·(P + _PAD)`` that
+    holds the full layout (:func:`_full_scratch`); its contents do not matter."""
     n_layers = modes.size
     n_entries = meta.shape[0]
     E = LB.ENTRIES_PER_LAYER
@@ -1095,7 +1098,7 @@ def _collapse_points(buf, meta, comps, modes, P, like, front_only=False):
         face_normal[k, 0], face_normal[k, 1], face_normal[k, 2] = _unit3(buf, off, strd, e_face, k)
     # the full layout: face normal, then for every slot its frame rows and its fields; rows
     # only of slots that hold a lobe somewhere are ever touched
-    F = np.empty((_FULL_ROWS, P + _PAD), dtype=like.dtype)
+    F = scratch[:_FULL_ROWS * (P + _PAD)].reshape((_FULL_ROWS, P + _PAD))
     for c in range(3):
         for i in range(P):
             F[c, i] = face_normal[i if n_face > 1 else 0, c]
@@ -1265,11 +1268,37 @@ def _collapse(self: Stack, normal=None, tangent=None, face_normal=None, dtype=np
 
 
 _LIKE = {np.dtype(np.float32): np.empty(0, np.float32), np.dtype(np.float64): np.empty(0, np.float64)}
+#: Collapses of up to this many points keep their full layout in a per-thread scratch array
+#: (one per dtype) from call to call: a fresh one is hundreds of megabytes of address space
+#: whose touched pages the kernel maps and clears on every call (about a tenth of a bake's
+#: collapse time). The bake collapses 32,768 points at a time; larger calls allocate.
+_SCRATCH_POINTS = 1 << 15
+_scratch = threading.local()
+
+
+def _full_scratch(dtype, P):
+    """A flat array for :func:`_collapse_points`' full layout of P points (see _SCRATCH_POINTS)."""
+    need = _FULL_ROWS * (P + _PAD)
+    if P > _SCRATCH_POINTS:
+        return np.empty(need, dtype=dtype)
+    kept = getattr(_scratch, "arrays", None)
+    if kept is None:
+        kept = _scratch.arrays = {}
+    a = kept.get(dtype)
+    if a is None or a.size < need:
+        a = kept[dtype] = np.empty(_FULL_ROWS * (_SCRATCH_POINTS + _PAD), dtype=dtype)
+    return a
+
+
+def _run_collapse(source, dtype, front_only):
+    """:func:`_collapse_points` of packed inputs (its full layout, the second value returned, is
+    the calling thread's scratch: read it before this thread's next collapse)."""
+    return _collapse_points(*source, _LIKE[dtype], front_only, _full_scratch(dtype, source[4]))
 
 
 def _lobe_set(source, dtype, emission, opacity, n_layers, front_only=False):
     """Run the compiled collapse on packed inputs; the LobeSet of its field array."""
-    F, full, n_rows, slot_row, slot_frame, face, err, entry = _collapse_points(*source, _LIKE[dtype], front_only)
+    F, full, n_rows, slot_row, slot_frame, face, err, entry = _run_collapse(source, dtype, front_only)
     if err == 3:
         raise RuntimeError("layer collapse: record pool exhausted (a bug)")
     if err:
@@ -1286,7 +1315,7 @@ def _lobe_set(source, dtype, emission, opacity, n_layers, front_only=False):
         # float64 Lobe objects: of this field array, or of the same collapse in float64
         if dtype == np.float64:
             return _lobes_of_fields(F, fresnel, slot_row, slot_frame)
-        F64, full64, _, rows, frames, _, _, _ = _collapse_points(*source, _LIKE[np.dtype(np.float64)], front_only)
+        F64, full64, _, rows, frames, _, _, _ = _run_collapse(source, np.dtype(np.float64), front_only)
         return _lobes_of_fields(F64, full64[_FULL_ROWS - LY.N_SLOTS:, :F64.shape[1]], rows, frames)
 
     def astype(new_dtype):
