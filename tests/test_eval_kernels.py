@@ -241,3 +241,75 @@ def test_one_pass_sampler_gives_the_directions_of_the_four_pass_sampler(name):
     kernels.sample_directions(*args, *[a[full:] for a in ins], *part)
     for a, b in zip(got, part):
         np.testing.assert_array_equal(a[full:], b)
+
+
+SHARED_FUSED = {
+    **{name: CASES[name] for name in sorted(FUSED)},
+    "smooth_plastic": lambda: us.lobes_from_params(us.SmitsParams(color=(0.2, 0.5, 0.9), roughness=0.05)),
+    "rough_paint": lambda: us.lobes_from_params(PAINT.replace(roughness=1.0)),
+    "bench_material": lambda: us.lobes_from_params(us.SmitsParams(color=(0.95, 0.64, 0.54), roughness=0.3,
+                                                                  metallic=0.7)),
+}
+
+
+@pytest.mark.parametrize("name", sorted(SHARED_FUSED))
+def test_float32_sampler_follows_the_double_sampler_and_weighs_by_eval_over_pdf(name):
+    """sample_points takes one float32 pass a chunk for the lobe sets of the fused path
+    (kernels.sample_fused32): the lobe ids of the double one-pass sampler (sample_directions) but where
+    float32 weights move a choice's boundary, directions within a few float32 ulps of its, and value and
+    pdf those of eval_pdf_chunked at the sampled directions, on both faces and through the padded tail."""
+    lobes = SHARED_FUSED[name]().astype(np.float32)
+    args = lobes.kernel_args()
+    assert kernels.fused_takes(*args[:3])
+    n = 3 * kernels.CHUNK + 37
+    wo = _directions(13, n).astype(np.float32)
+    u = np.random.default_rng(14).random((n, 3)).astype(np.float32)
+    ins = [np.ascontiguousarray(a) for a in (*wo.T, *u.T)]
+    got = [np.zeros(n, np.float32) for _ in range(7)] + [np.zeros(n, np.int32)]
+    kernels.sample_points(*args, *ins, *got)
+    ref = [np.zeros(n, np.float32) for _ in range(3)] + [np.zeros(n, np.int32)]
+    kernels.sample_directions(*args, *ins, *ref)
+    same = got[7] == ref[3]
+    assert same.mean() > 0.999 and np.count_nonzero(got[7] >= 0) > n // 2
+    for k in range(3):
+        np.testing.assert_allclose(got[k][same], ref[k][same], rtol=0, atol=1e-6)
+    f = np.empty((4, n), np.float32)
+    kernels.eval_pdf_chunked(*args, *ins[:3], *got[:3], *f, True)
+    ok = got[6] > 0
+    assert ok.mean() > 0.5
+    np.testing.assert_allclose(got[6][ok], f[3][ok], rtol=1e-6)
+    for k in range(3):
+        np.testing.assert_allclose(got[3 + k][ok], f[k][ok] / f[3][ok], rtol=1e-6, atol=1e-30)
+    assert np.all(got[3][~ok] == 0) and np.all(got[6][~ok] == 0)
+    # the tail: a point's sample does not depend on where the batch ends
+    full = (n // kernels.CHUNK) * kernels.CHUNK
+    part = [np.zeros(n - full, np.float32) for _ in range(7)] + [np.zeros(n - full, np.int32)]
+    kernels.sample_points(*args, *[a[full:] for a in ins], *part)
+    for a, b in zip(got, part):
+        np.testing.assert_array_equal(a[full:], b)
+
+
+def test_float32_sin_cos_and_log():
+    import numba
+
+    @numba.njit
+    def run(u, x):
+        c = np.empty_like(u)
+        s = np.empty_like(u)
+        g = np.empty_like(x)
+        for k in range(u.size):
+            c[k], s[k] = kernels.sincos_turns32(u[k])
+        for k in range(x.size):
+            g[k] = kernels.log32(x[k])
+        return c, s, g
+
+    u = np.concatenate([np.linspace(0.0, 1.0, 100001), [0.125, 0.375, 0.625, 0.875, 1.0 - 2.0 ** -24]])
+    u = u.astype(np.float32)
+    x = np.concatenate([np.geomspace(2.0 ** -126, 1.0, 100001), 1.0 - np.geomspace(2.0 ** -24, 0.5, 1001),
+                        [1.0, 0.5, 2.0 ** -126]]).astype(np.float32)
+    c, s, g = run(u, x)
+    phi = 2.0 * np.pi * u.astype(np.float64)
+    assert np.abs(c - np.cos(phi)).max() < 3e-7 and np.abs(s - np.sin(phi)).max() < 3e-7
+    exact = np.log(x.astype(np.float64))
+    assert np.all(np.abs(g - exact) <= 4e-7 * np.maximum(np.abs(exact), 1e-30) + 1e-12)
+    assert g[-3] == 0.0

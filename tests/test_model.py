@@ -8,6 +8,7 @@ import pytest
 import usdsmits as us
 from usdsmits.model import constants as K
 from usdsmits.model import layout as L
+from usdsmits.model import kernels
 from usdsmits.model.kernels import transmit_center
 
 from chi2 import goodness_of_fit
@@ -133,10 +134,14 @@ def test_pdf_integrates_to_one(rough, metal, trans):
         assert abs(mass - 1.0) < 1e-3, (deg, mass)
 
 
-def test_weight_equals_eval_over_pdf():
+@pytest.mark.parametrize("params,dtype", [
+    (dict(color=(0.7, 0.4, 0.2), roughness=0.3, metallic=0.5, transmission=0.6, anisotropy=-0.4), np.float64),
+    # a float32 lobe set of the fused path: the one-pass sampler (kernels.sample_fused32)
+    (dict(color=(0.7, 0.4, 0.2), roughness=0.2, metallic=0.5), np.float32),
+])
+def test_weight_equals_eval_over_pdf(params, dtype):
     rng = np.random.default_rng(11)
-    lobes = us.lobes_from_params(us.SmitsParams(color=(0.7, 0.4, 0.2), roughness=0.3, metallic=0.5,
-                                                transmission=0.6, anisotropy=-0.4), dtype=np.float64)
+    lobes = us.lobes_from_params(us.SmitsParams(**params), dtype=dtype)
     wo = _random_hemisphere(rng, 20_000)
     s = us.sample_bsdf(lobes, wo, rng.random((20_000, 3)))
     f, pdf = us.eval_pdf_bsdf(lobes, wo, s.wi)
@@ -150,7 +155,11 @@ def test_weight_equals_eval_over_pdf():
 
 CHI2_SAMPLES = 1_000_000
 _views = list(VIEW_DEGREES) + [float(np.random.default_rng(RANDOM_VIEW_SEED).uniform(0, 89))]
-N_CHI2 = len(GRID) * len(_views) * 5 + 1  # sphere bins, and per narrow lobe a binomial and local bins
+# float32 lobe sets the fused one-pass sampler holds (kernels.sample_fused32: no transmission), sampled
+# against the double pdf
+FLOAT32_CHI2 = [(0.0, 1.0), (0.3, 0.5), (1.0, 0.0)]
+# sphere bins, and per narrow lobe a binomial and local bins
+N_CHI2 = (len(GRID) + len(FLOAT32_CHI2)) * len(_views) * 5 + 1
 ALPHA = 0.01 / N_CHI2  # Bonferroni over the suite
 
 
@@ -161,6 +170,18 @@ def test_sampling_matches_pdf_chi2(rough, metal, trans):
     for k, deg in enumerate(_views):
         wo = view(deg, azimuth=0.3 * k)
         pvalues, _ = goodness_of_fit(lobes, lobes, wo, CHI2_SAMPLES, seed=100 + k, caps=_caps(lobes, params, wo))
+        assert min(pvalues) > ALPHA, (deg, pvalues)
+
+
+@pytest.mark.parametrize("rough,metal", FLOAT32_CHI2)
+def test_float32_one_pass_sampling_matches_pdf_chi2(rough, metal):
+    params = white(rough, metal, 0.0)
+    lobes = us.lobes_from_params(params, dtype=np.float64)
+    lobes32 = us.lobes_from_params(params)
+    assert lobes32.dtype == np.float32 and kernels.fused_takes(*lobes32.kernel_args()[:3])
+    for k, deg in enumerate(_views):
+        wo = view(deg, azimuth=0.3 * k + 0.1)
+        pvalues, _ = goodness_of_fit(lobes, lobes32, wo, CHI2_SAMPLES, seed=200 + k, caps=_caps(lobes, params, wo))
         assert min(pvalues) > ALPHA, (deg, pvalues)
 
 

@@ -519,7 +519,16 @@ def _weights(w_r, w_g, w_b, pdf, lobe):
 def sample_points(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, wox, woy, woz, u0, u1, u2,
                   wix, wiy, wiz, w_r, w_g, w_b, pdf, lobe):
     """Sample N directions (chunked, vectorized: :func:`sample_directions`), then f and pdf of all of them
-    through the vectorized :func:`eval_pdf_chunked`; weight = f·|cos|/pdf."""
+    through the vectorized :func:`eval_pdf_chunked`; weight = f·|cos|/pdf. A shared float32 lobe set that
+    the fused path holds goes through :func:`sample_fused32` (all three in one chunked pass)."""
+    if F.shape[1] == 1 and F.dtype == np.float32 and fused_takes(F, slot_row, slot_frame):
+        n_l, consts, tab = fused_plan(F, slot_row, slot_frame, norm_tab)
+        sc, ids = sample_plan32(F, slot_row, slot_frame)
+        mx = np.float32(norm_tab.shape[1] - 1)
+        _by_chunks(F, 0, (wox, woy, woz, u0, u1, u2), (wix, wiy, wiz, w_r, w_g, w_b, pdf, lobe),
+                   lambda Fc, i, o: sample_fused32(n_l, consts, tab, sc, ids, F[0, 0], F[1, 0], F[2, 0], mx, *i,
+                                                   *o, numba.get_num_threads()))
+        return
     sample_directions(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, wox, woy, woz, u0, u1, u2,
                       wix, wiy, wiz, lobe)
     eval_pdf_chunked(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, wox, woy, woz, wix, wiy, wiz,
@@ -2390,6 +2399,293 @@ def _sample_fused(F, slot_row, slot_frame, wox, woy, woz, u0, u1, u2, wix, wiy, 
         if n_front < SAMPLE_CHUNK:
             _sample_fused_face(1, wd1, td1, wh1, qh1, pos1, fnx, fny, fnz, wox[lo:hi], woy[lo:hi], woz[lo:hi],
                                u0[lo:hi], u1[lo:hi], u2[lo:hi], wix[lo:hi], wiy[lo:hi], wiz[lo:hi], lobe[lo:hi])
+
+
+# --- shared lobe set, float32: sampling, value and pdf in one chunked pass ---------------------------
+#
+# :func:`sample_points` for the lobe sets of the fused eval path, in float32: per chunk the directions
+# (:func:`_sample32_face`: the weights, the choice and the chosen lobe's direction of
+# :func:`_sample_fused_face`, in float32 arithmetic with float32 polynomials for sin/cos and log), then
+# the value and pdf of those directions by the fused eval's own passes (so they are exactly what
+# :func:`eval_pdf_chunked` gives for them) and the weights, while the chunk is in cache. The lobe ids are
+# those of the double sampler but where the float32 weights move a choice's boundary (~1e-7 of the
+# points); the directions agree with it to a few float32 ulps (tests/test_eval_kernels.py).
+# :func:`sample_directions` (:func:`_sample_fused`, double arithmetic) stays the reference.
+
+@numba.extending.intrinsic
+def _split_log2(typingctx, x):
+    """(e, m) with x = 2^e·m, m in [√½, √2), for a positive normal float32 x, as float32s (integer
+    arithmetic on the bits, 32-bit lanes; numba's own integer arithmetic widens to 64 bits)."""
+    if x != numba.types.float32:
+        return None
+
+    def codegen(context, builder, signature, args):
+        i32 = llvm_ir.IntType(32)
+        b = builder.sub(builder.bitcast(args[0], i32), llvm_ir.Constant(i32, 0x3F3504F3))  # bits of √½
+        e = builder.ashr(b, llvm_ir.Constant(i32, 23))
+        m = builder.add(builder.sub(b, builder.shl(e, llvm_ir.Constant(i32, 23))), llvm_ir.Constant(i32, 0x3F3504F3))
+        return context.make_tuple(builder, signature.return_type,
+                                  [builder.sitofp(e, llvm_ir.FloatType()), builder.bitcast(m, llvm_ir.FloatType())])
+    return numba.types.UniTuple(numba.types.float32, 2)(numba.types.float32), codegen
+
+
+@numba.njit(**_inline)
+def _poly32(x, c):
+    """c[0] + c[1]·x + … + c[4]·x⁴ in float32 (Horner)."""
+    return np.float32(c[0]) + x * (np.float32(c[1]) + x * (np.float32(c[2]) + x * (np.float32(c[3]) + x * np.float32(
+        c[4]))))
+
+
+@numba.njit(**_inline)
+def sincos_turns32(u):
+    """(cos 2πu, sin 2πu) in float32 for u in [0, 1]: reduction to ±1/8 turn, odd degree-9 / even degree-8
+    Taylor polynomials (truncation below 3e-8 at π/4)."""
+    q = np.floor(u * np.float32(4.0) + np.float32(0.5))
+    x = (u - np.float32(0.25) * q) * np.float32(TWO_PI)
+    x2 = x * x
+    s = x * _poly32(x2, (1.0, -1.0 / 6.0, 1.0 / 120.0, -1.0 / 5040.0, 1.0 / 362880.0))
+    c = _poly32(x2, (1.0, -0.5, 1.0 / 24.0, -1.0 / 720.0, 1.0 / 40320.0))
+    odd = (q == np.float32(1.0)) | (q == np.float32(3.0))
+    cc = s if odd else c
+    ss = c if odd else s
+    cc = -cc if (q == np.float32(1.0)) | (q == np.float32(2.0)) else cc
+    ss = -ss if (q == np.float32(2.0)) | (q == np.float32(3.0)) else ss
+    return cc, ss
+
+
+_LN2_HI = np.float32(0.693145751953125)  # 11 significant bits: e·LN2_HI is exact for |e| < 2¹³
+_LN2_LO = np.float32(LN2 - 0.693145751953125)
+
+
+@numba.njit(**_inline)
+def log32(x):
+    """log x in float32 for 0 < x (clamped to ≥ 2⁻¹²⁶), relative error a few ulps: the exponent from the
+    bits, the mantissa in [√½, √2) and 2·atanh((m − 1)/(m + 1)) to degree 9."""
+    ef, m = _split_log2(max(x, np.float32(1.1754944e-38)))
+    f = m - np.float32(1.0)
+    s = f / (np.float32(2.0) + f)
+    s2 = s * s
+    lm = np.float32(2.0) * s * _poly32(s2, (1.0, 1.0 / 3.0, 1.0 / 5.0, 1.0 / 7.0, 1.0 / 9.0))
+    return ef * _LN2_HI + (lm + ef * _LN2_LO)
+
+
+_SC = 14 + 4 * FUSED_G  # sampling constants of a face (see sample_plan32)
+
+
+@numba.njit(**_jit)
+def sample_plan32(F, slot_row, slot_frame):
+    """Float32 sampling constants of both faces for a lobe set the fused path holds, and the lobe ids.
+
+    Per face: the diffuse's signed normal, its basis vector A (as basis(n)), its selection weight's
+    constants (mean C⊥·20/21, mean C∥: weight = a·(1 − (1 − μo)⁵) + b), the highlights' signed normal and
+    tangent, then per highlight (mean C⊥, mean C∥ − mean C⊥, 1/p, e^−p). A missing lobe has zero
+    weight constants. ``ids[face, 0]`` is the diffuse's lobe id, ``ids[face, 1 + l]`` highlight l's."""
+    sc = np.zeros((2, _SC), dtype=np.float32)
+    ids = np.zeros((2, 1 + FUSED_G), dtype=np.int32)
+    for face in range(2):
+        sgn = 1.0 if face == 0 else -1.0
+        base = face * L.SLOTS_PER_FACE
+        sc[face, 2] = sgn
+        sc[face, 3] = 1.0
+        sc[face, 10] = sgn
+        sc[face, 11] = 1.0
+        for l in range(1 + FUSED_G):
+            ids[face, l] = base
+        count = 0
+        for slot in range(L.SLOTS_PER_FACE):
+            s = base + slot
+            r = slot_row[s]
+            if r < 0:
+                continue
+            fr = slot_frame[s]
+            cp = (np.float64(F[r, 0]) + np.float64(F[r + 1, 0]) + np.float64(F[r + 2, 0])) / 3.0
+            ca = (np.float64(F[r + 3, 0]) + np.float64(F[r + 4, 0]) + np.float64(F[r + 5, 0])) / 3.0
+            if _SLOT_KIND[slot] == L.KIND_DIFFUSE:
+                ax = sgn * np.float64(F[fr, 0])
+                ay = sgn * np.float64(F[fr + 1, 0])
+                az = sgn * np.float64(F[fr + 2, 0])
+                sign = 1.0 if az >= 0.0 else -1.0
+                a = -1.0 / (sign + az)
+                sc[face, 0] = ax
+                sc[face, 1] = ay
+                sc[face, 2] = az
+                sc[face, 3] = 1.0 + sign * ax * ax * a
+                sc[face, 4] = sign * ax * ay * a
+                sc[face, 5] = -sign * ax
+                sc[face, 6] = cp * DIFFUSE_AVERAGE
+                sc[face, 7] = ca
+                ids[face, 0] = s
+                continue
+            for a in range(3):
+                sc[face, 8 + a] = sgn * F[fr + a, 0]
+                sc[face, 11 + a] = F[fr + 3 + a, 0]
+            pt = np.float64(F[r + L.F_P_T, 0])
+            o = 14 + 4 * count
+            sc[face, o] = cp
+            sc[face, o + 1] = ca - cp
+            sc[face, o + 2] = 1.0 / pt
+            sc[face, o + 3] = exp_neg(-pt)
+            ids[face, 1 + count] = s
+            count += 1
+    return sc, ids
+
+
+@numba.njit(**_inline)
+def _lobe_sel(a, o, f5, live):
+    return max(a[o] + a[o + 1] * f5, np.float32(0.0)) if live else np.float32(0.0)
+
+
+@numba.njit(**_jit)
+def _sample32_face(face, a, ids, fnx, fny, fnz, wox, woy, woz, u0, u1, u2, wix, wiy, wiz, lobe):
+    """Directions and lobe ids, float32, for the points that see ``face``."""
+    one = np.float32(1.0)
+    zero = np.float32(0.0)
+    front = face == 0
+    d0 = ids[0]
+    d1 = ids[1]
+    d2 = ids[2]
+    d3 = ids[3]
+    d4 = ids[4]
+    for k in range(wox.size):
+        ox = wox[k]
+        oy = woy[k]
+        oz = woz[k]
+        on = (fnx * ox + fny * oy + fnz * oz >= zero) == front
+        dmo = a[0] * ox + a[1] * oy + a[2] * oz
+        s0 = max(a[6] * (one - pow5(one - dmo)) + a[7], zero) if dmo > zero else zero
+        hmo = a[8] * ox + a[9] * oy + a[10] * oz
+        f5 = pow5(one - hmo)
+        live = hmo > zero
+        s1 = _lobe_sel(a, 14, f5, live)
+        s2 = _lobe_sel(a, 18, f5, live)
+        s3 = _lobe_sel(a, 22, f5, live)
+        s4 = _lobe_sel(a, 26, f5, live)
+        c1 = s0 + s1
+        c2 = c1 + s2
+        c3 = c2 + s3
+        c4 = c3 + s4
+        target = c4 * u0[k]
+        # the first live lobe whose cumulative weight passes the target (the last live one if rounding
+        # leaves none), as sample_direction
+        k4 = s4 > zero
+        k3 = (s3 > zero) & ((target < c3) | (not k4))
+        k2 = (s2 > zero) & ((target < c2) | (not (k3 | k4)))
+        k1 = (s1 > zero) & ((target < c1) | (not (k2 | k3 | k4)))
+        k0 = (s0 > zero) & ((target < s0) | (not (k1 | k2 | k3 | k4)))
+        # chosen: the first of k0..k4 that holds
+        hl = not k0
+        slot = d0 if k0 else (d1 if k1 else (d2 if k2 else (d3 if k3 else (d4 if k4 else np.int32(-1)))))
+        iq = a[16] if k1 else (a[20] if k2 else (a[24] if k3 else a[28]))
+        ex = a[17] if k1 else (a[21] if k2 else (a[25] if k3 else a[29]))
+        v1 = u1[k]
+        v2 = u2[k]
+        cphi, sphi = sincos_turns32(v1 if hl else v2)
+        # log(1 − x), x = u2·(1 − e^−p), of the truncated exponential, accurate at both ends in float32:
+        # 1 − x as (1 − u2) + u2·e^−p (no cancellation as u2 → 1, where 1 − x in float32 was off by 5e-4
+        # relative) and log w·x/(1 − w) (log1p as Goldberg's: no cancellation as x → 0)
+        x = v2 * (one - ex)
+        w = (one - v2) + v2 * ex
+        lg = log32(w) * (x / (one - w)) if w < one else -x
+        ra = min(max(-lg * iq, zero), one) if hl else v1
+        r = np.sqrt(ra)
+        z = np.sqrt(max(one - ra, zero))
+        cax = a[11] if hl else a[3]
+        cay = a[12] if hl else a[4]
+        caz = a[13] if hl else a[5]
+        ccx = a[8] if hl else a[0]
+        ccy = a[9] if hl else a[1]
+        ccz = a[10] if hl else a[2]
+        cbx = ccy * caz - ccz * cay
+        cby = ccz * cax - ccx * caz
+        cbz = ccx * cay - ccy * cax
+        lx = r * cphi
+        ly = r * sphi
+        vx = lx * cax + ly * cbx + z * ccx
+        vy = lx * cay + ly * cby + z * ccy
+        vz = lx * caz + ly * cbz + z * ccz
+        hwo = vx * ox + vy * oy + vz * oz
+        wx = np.float32(2.0) * hwo * vx - ox if hl else vx
+        wy = np.float32(2.0) * hwo * vy - oy if hl else vy
+        wz = np.float32(2.0) * hwo * vz - oz if hl else vz
+        mi = wx * ccx + wy * ccy + wz * ccz
+        fold = hl & (mi < zero)
+        wx = wx - np.float32(2.0) * mi * ccx if fold else wx
+        wy = wy - np.float32(2.0) * mi * ccy if fold else wy
+        wz = wz - np.float32(2.0) * mi * ccz if fold else wz
+        inv = one / np.sqrt(wx * wx + wy * wy + wz * wz)
+        none = slot < 0
+        wix[k] = (zero if none else wx * inv) if on else wix[k]
+        wiy[k] = (zero if none else wy * inv) if on else wiy[k]
+        wiz[k] = (one if none else wz * inv) if on else wiz[k]
+        lobe[k] = slot if on else lobe[k]
+
+
+@numba.njit(parallel=True, **_jit)
+def sample_fused32(n_l, c, tab, sc, ids, fnx, fny, fnz, mx, wox, woy, woz, u0, u1, u2, wix, wiy, wiz,
+                   w_r, w_g, w_b, pdf, lobe, threads):
+    """Samples of the fused path over whole chunks (``wox.size`` a multiple of CHUNK): per chunk the
+    directions and lobe ids (:func:`_sample32_face`, a face a sweep), then the passes of
+    :func:`eval_fused32` on them while they are in cache, then weight = value/pdf (0 and pdf 0 where the
+    pdf is 0 or no lobe was chosen, as :func:`_weights`). (n_l, c, tab) from :func:`fused_plan`,
+    (sc, ids) from :func:`sample_plan32`."""
+    n_chunks = wox.size // CHUNK
+    parts = min(n_chunks, 4 * threads)
+    for part in numba.prange(parts):
+        scratch = np.empty((6, CHUNK), dtype=np.float32)  # as eval_fused32
+        cells = np.empty((2, CHUNK), dtype=np.int32)
+        nn = np.empty((FUSED_G, CHUNK), dtype=np.float32)
+        front = _row12(c, 0)
+        back = _row12(c, 1)
+        a0 = (sc[0, 0], sc[0, 1], sc[0, 2], sc[0, 3], sc[0, 4], sc[0, 5], sc[0, 6], sc[0, 7], sc[0, 8], sc[0, 9],
+              sc[0, 10], sc[0, 11], sc[0, 12], sc[0, 13], sc[0, 14], sc[0, 15], sc[0, 16], sc[0, 17], sc[0, 18],
+              sc[0, 19], sc[0, 20], sc[0, 21], sc[0, 22], sc[0, 23], sc[0, 24], sc[0, 25], sc[0, 26], sc[0, 27],
+              sc[0, 28], sc[0, 29])
+        a1 = (sc[1, 0], sc[1, 1], sc[1, 2], sc[1, 3], sc[1, 4], sc[1, 5], sc[1, 6], sc[1, 7], sc[1, 8], sc[1, 9],
+              sc[1, 10], sc[1, 11], sc[1, 12], sc[1, 13], sc[1, 14], sc[1, 15], sc[1, 16], sc[1, 17], sc[1, 18],
+              sc[1, 19], sc[1, 20], sc[1, 21], sc[1, 22], sc[1, 23], sc[1, 24], sc[1, 25], sc[1, 26], sc[1, 27],
+              sc[1, 28], sc[1, 29])
+        i0 = (ids[0, 0], ids[0, 1], ids[0, 2], ids[0, 3], ids[0, 4])
+        i1 = (ids[1, 0], ids[1, 1], ids[1, 2], ids[1, 3], ids[1, 4])
+        for ci in range(part * n_chunks // parts, (part + 1) * n_chunks // parts):
+            lo = ci * CHUNK
+            hi = lo + CHUNK
+            ox = wox[lo:hi]
+            oy = woy[lo:hi]
+            oz = woz[lo:hi]
+            ix = wix[lo:hi]
+            iy = wiy[lo:hi]
+            iz = wiz[lo:hi]
+            o_r = w_r[lo:hi]
+            o_g = w_g[lo:hi]
+            o_b = w_b[lo:hi]
+            o_p = pdf[lo:hi]
+            lb = lobe[lo:hi]
+            n_front = 0
+            for k in range(CHUNK):
+                n_front += 1 if fnx * ox[k] + fny * oy[k] + fnz * oz[k] >= np.float32(0.0) else 0
+            if n_front > 0:
+                _sample32_face(0, a0, i0, fnx, fny, fnz, ox, oy, oz, u0[lo:hi], u1[lo:hi], u2[lo:hi], ix, iy, iz, lb)
+            if n_front < CHUNK:
+                _sample32_face(1, a1, i1, fnx, fny, fnz, ox, oy, oz, u0[lo:hi], u1[lo:hi], u2[lo:hi], ix, iy, iz, lb)
+            _fused_frame32(front, back, fnx, fny, fnz, mx, ox, oy, oz, ix, iy, iz, o_r, o_g, o_b, scratch[0],
+                           scratch[1], scratch[2], scratch[3], scratch[4], scratch[5], cells[0], cells[1])
+            if n_l > 0:
+                _fused_lookup32(n_l, tab, cells[0], scratch[3], cells[1], scratch[4], nn)
+                if n_front > 0:
+                    _fused_lobes32(n_l, c, 0, scratch[0], scratch[1], scratch[2], scratch[5], nn, o_r, o_g, o_b)
+                if n_front < CHUNK:
+                    _fused_lobes32(n_l, c, 1, scratch[0], scratch[1], scratch[2], scratch[5], nn, o_r, o_g, o_b)
+            if n_front > 0:
+                _fused_pdf32(n_l, c, 0, fnx, fny, fnz, ox, oy, oz, ix, iy, iz, o_p)
+            if n_front < CHUNK:
+                _fused_pdf32(n_l, c, 1, fnx, fny, fnz, ox, oy, oz, ix, iy, iz, o_p)
+            for k in range(CHUNK):
+                ok = (o_p[k] > np.float32(0.0)) & (lb[k] >= 0)
+                inv = np.float32(1.0) / o_p[k] if ok else np.float32(0.0)
+                o_r[k] *= inv
+                o_g[k] *= inv
+                o_b[k] *= inv
+                o_p[k] = o_p[k] if ok else np.float32(0.0)
 
 
 def sample_directions(F, slot_row, slot_frame, norm_tab, fresnel_tab, aniso_tab, wox, woy, woz, u0, u1, u2,
