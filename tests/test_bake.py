@@ -352,3 +352,31 @@ def test_compiled_constant_rule():
     for a in cases:
         for tol in (1e-6, 0.0, 1e-3):
             assert _is_constant(a, tol) == ref(a, tol), (a, tol)
+
+
+def test_bake_restores_numpys_huge_page_setting(ball, tmp_path):
+    """bake() runs with numpy's huge-page advice off (see job._small_pages) and gives the host
+    process its setting back, whatever it was, also when the bake fails."""
+    from numpy._core.multiarray import _set_madvise_hugepage
+
+    from usdsmits.bake import job as bake_job
+
+    seen = []
+    inner = bake_job._Job.__init__
+
+    def spy(self, *a, **k):
+        seen.append(_set_madvise_hugepage(False))      # the setting inside the bake (left as it was)
+        inner(self, *a, **k)
+
+    before = _set_madvise_hugepage(True)
+    try:
+        bake_job._Job.__init__ = spy
+        bake(ball, tmp_path / "a", settings=BakeSettings(resolution=32), progress=False)
+        assert _set_madvise_hugepage(False) is True     # restored to on ...
+        with pytest.raises(usdsmits.SmitsError):
+            bake(ball, tmp_path / "b", settings=BakeSettings(resolution=0), progress=False)
+        assert _set_madvise_hugepage(True) is False     # ... and to off, after an error too
+        assert seen and not any(seen)
+    finally:
+        bake_job._Job.__init__ = inner
+        _set_madvise_hugepage(before)

@@ -636,6 +636,35 @@ def _set_threads(threads):
         pass
 
 
+def _small_pages(fn):
+    """``fn`` with numpy's madvise(MADV_HUGEPAGE) on its big arrays off while it runs (the setting
+    before it is restored after, also on errors).
+
+    A bake allocates, fills and frees arrays of tens of MB for every run of texels and every
+    texture image; with transparent huge pages in ``madvise`` mode (numpy asks for them on arrays
+    of 4 MB and more) their first touches cost more kernel time than the 4 KB pages do: the
+    2048² material bake of bench/bake.py took a median 32.3 s of process CPU with them and 27.1 s
+    without, in interleaved rounds in one process (sys time 3.4-5.0 s -> 1.4-3.1 s)."""
+    import functools
+
+    @functools.wraps(fn)
+    def run(*args, **kwargs):
+        try:
+            from numpy._core.multiarray import _set_madvise_hugepage
+        except ImportError:                     # numpy 1.x
+            try:
+                from numpy.core.multiarray import _set_madvise_hugepage
+            except ImportError:                 # pragma: no cover - no such switch: nothing to change
+                return fn(*args, **kwargs)
+        before = _set_madvise_hugepage(False)
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            _set_madvise_hugepage(before)
+    return run
+
+
+@_small_pages
 def bake(source, outdir, *, prim=None, settings: BakeSettings | None = None, tile=None, threads=1, force=False,
          progress=None, tile_texels=TILE_TEXELS) -> BakeReport:
     """Bake the standin of ``prim`` of ``source`` into ``outdir`` (see the module text).
@@ -720,6 +749,7 @@ def bake(source, outdir, *, prim=None, settings: BakeSettings | None = None, til
     return rep
 
 
+@_small_pages
 def merge(outdir, *, threads=1, progress=None) -> BakeReport:
     """Assemble the standin from the complete tile sets in ``outdir/.work`` (after ``--tile`` tasks)."""
     t0 = time.time()
