@@ -1765,7 +1765,7 @@ def _mx_fit(src, model_name, lobes=None):
                np.ascontiguousarray(np.broadcast_to(sc["coated"], (P,)), dtype=np.bool_),
                np.empty((8, 8)), np.empty((3, _GLMU.size)), np.array([REFIT_RIDGE, REFIT_RIDGE_METAL]),
                np.empty(3 * _GLMU.size + 16), np.empty((REFIT_ROWS, REFIT_CHUNK)),
-               np.empty(REFIT_CHUNK, np.int64))
+               np.empty(REFIT_CHUNK, np.int64), np.empty((COAT_ROWS, REFIT_CHUNK)), np.empty(REFIT_CHUNK, np.int64))
     out = dict(m=sv[:, 0], base_color=base_color, rough=sv[:, 1], eta=sv[:, 2], spec_color=spec_color, cw=sv[:, 3],
                coat_ior=sv[:, 4], gc=sv[:, 5], f90=f90, f0=f0, use_coat=sv[:, 6] > 0.5, spec_roughness=sv[:, 7],
                spec_ior=sv[:, 8], spec_weight=sv[:, 9])
@@ -2553,14 +2553,58 @@ def _flush_mixed(q, ET, cells, RB, nb, ridge, pidx, out_base, out_spec, out_s):
         out_s[p, 9] = RB[_R_BW, j]
 
 
+#: rows of the coat inversions' chunk buffer (:func:`_flush_coated`)
+(_C_RC4, _C_CW, _C_ROUGH, _C_TARGET, _C_CIOR, _C_LO, _C_HI, _C_LO2, _C_HI2) = range(9)
+COAT_ROWS = 9
+
+
+@_nb.njit(**_NJF)
+def _flush_coated(CB, nb, cidx, out_s):
+    """OpenPBR's specular roughness and IOR (columns 7, 8 of ``out_s``) of a chunk's coated points
+    (``cidx``; CB columns j < nb: rows _C_RC4, _C_CW the coat's 2·rc⁴ and weight, _C_ROUGH the
+    fitted roughness, _C_TARGET the fitted IOR, _C_CIOR the coat's): the inverses of the coat's
+    widening and relative IOR, each a 40-step bisection (the points side by side: the loop over
+    them vectorizes, each point's steps those of one point at a time). A full coat sees only
+    max(s/c, c/s): s = c/η below the coat's IOR gives the same surface; whichever of the two lies
+    nearer the usual 1.5 is taken."""
+    for j in range(nb):
+        CB[_C_LO, j] = 0.0
+        CB[_C_HI, j] = 1.0
+        CB[_C_LO2, j] = max(CB[_C_CIOR, j], 1.0001)
+        CB[_C_HI2, j] = 6.0
+    for _ in range(40):
+        for j in range(nb):
+            lo = CB[_C_LO, j]
+            hi = CB[_C_HI, j]
+            mid = 0.5 * (lo + hi)
+            below = _widen(mid, CB[_C_RC4, j], CB[_C_CW, j]) < CB[_C_ROUGH, j]
+            CB[_C_LO, j] = mid if below else lo
+            CB[_C_HI, j] = hi if below else mid
+            lo2 = CB[_C_LO2, j]
+            hi2 = CB[_C_HI2, j]
+            mid2 = 0.5 * (lo2 + hi2)
+            below2 = _relative_ior(mid2, CB[_C_CIOR, j], CB[_C_CW, j]) < CB[_C_TARGET, j]
+            CB[_C_LO2, j] = mid2 if below2 else lo2
+            CB[_C_HI2, j] = hi2 if below2 else mid2
+    for j in range(nb):
+        s_ior = 0.5 * (CB[_C_LO2, j] + CB[_C_HI2, j])
+        low = CB[_C_CIOR, j] / CB[_C_TARGET, j]
+        if CB[_C_CW, j] >= 1 - 1e-9 and low >= 1.0001 and abs(low - 1.5) < abs(s_ior - 1.5):
+            s_ior = low
+        p = cidx[j]
+        out_s[p, 7] = 0.5 * (CB[_C_LO, j] + CB[_C_HI, j])
+        out_s[p, 8] = s_ior
+
+
 @_nb.njit(**_NJF)
 def _nb_mx_fit(fb, ET, q, R, A, ii, L, model, Hp, Hq, Hc, He, Hi, Hf, order, Dp, Dq, metal_hint, metallic,
                transmission, single, mus, out_base, out_spec, out_f0, out_f90, out_s, flags, g2021, afx, alp0, alps,
-               TA, TB, ln_peak, ST, coated, lsq, nodes, ridges, tmp, RB, pidx):
+               TA, TB, ln_peak, ST, coated, lsq, nodes, ridges, tmp, RB, pidx, CB, cidx):
     """OpenPBR (``model`` 0) / Standard Surface (1) per point. ``single``, ``mus``: scratch
     (:func:`_hl_scratch`, (6, GL nodes)), ``lsq`` (8, 8), ``nodes`` (3, GL nodes), ``tmp`` (GL nodes × 3 + 16),
     ``RB`` (REFIT_ROWS, REFIT_CHUNK), ``pidx`` (REFIT_CHUNK): the partly metallic refit's chunk
-    (:func:`_refit_mixed_chunk`);
+    (:func:`_refit_mixed_chunk`), ``CB`` (COAT_ROWS, REFIT_CHUNK), ``cidx`` (REFIT_CHUNK): the coat
+    inversions' (:func:`_flush_coated`);
     ``g2021`` … ``ln_peak``: :func:`_albedo_tables` (the source albedo of a point the refit reaches is
     made there, :func:`_albedo_point`); out_s columns: metalness, roughness, η, coat
     weight, coat IOR, coat roughness, coat used, OpenPBR specular roughness and IOR (the inverses
@@ -2572,8 +2616,9 @@ def _nb_mx_fit(fb, ET, q, R, A, ii, L, model, Hp, Hq, Hc, He, Hi, Hf, order, Dp,
     Dp, Dq, metal_hint, metallic = _unmanaged(Dp), _unmanaged(Dq), _unmanaged(metal_hint), _unmanaged(metallic)
     out_base, out_spec = _unmanaged(out_base), _unmanaged(out_spec)
     ST, coated, lsq, nodes = _unmanaged(ST), _unmanaged(coated), _unmanaged(lsq), _unmanaged(nodes)
-    RB, pidx = _unmanaged(RB), _unmanaged(pidx)
+    RB, pidx, CB, cidx = _unmanaged(RB), _unmanaged(pidx), _unmanaged(CB), _unmanaged(cidx)
     nmix = 0
+    ncoat = 0
     g2021, afx, TA, TB, tmp = _unmanaged(g2021), _unmanaged(afx), _unmanaged(TA), _unmanaged(TB), _unmanaged(tmp)
     out_f0, out_f90 = _unmanaged(out_f0), _unmanaged(out_f90)
     nmu = q.shape[1]
@@ -2715,29 +2760,16 @@ def _nb_mx_fit(fb, ET, q, R, A, ii, L, model, Hp, Hq, Hc, He, Hi, Hf, order, Dp,
         out_s[p, 6] = 1.0 if use_coat else 0.0
         s_rough, s_ior = rough, max(eta_d, 1.0001)
         if model == 0 and cw > 0:
-            # base roughness widened by the coat and specular IOR relative to it: invert both
-            # (the two bisections side by side, their steps as selects: independent chains, no
-            # unpredictable branches)
-            rc4 = 2 * (gc * gc) * (gc * gc)
-            lo, hi = 0.0, 1.0
-            target = s_ior
-            lo2, hi2 = max(coat_ior, 1.0001), 6.0
-            for _ in range(40):
-                mid = 0.5 * (lo + hi)
-                below = _widen(mid, rc4, cw) < rough
-                lo = mid if below else lo
-                hi = hi if below else mid
-                mid2 = 0.5 * (lo2 + hi2)
-                below2 = _relative_ior(mid2, coat_ior, cw) < target
-                lo2 = mid2 if below2 else lo2
-                hi2 = hi2 if below2 else mid2
-            s_rough = 0.5 * (lo + hi)
-            s_ior = 0.5 * (lo2 + hi2)
-            # a full coat sees only max(s/c, c/s): s = c/η below the coat's IOR gives the same
-            # surface; take whichever of the two lies nearer the usual 1.5
-            low = coat_ior / target
-            if cw >= 1 - 1e-9 and low >= 1.0001 and abs(low - 1.5) < abs(s_ior - 1.5):
-                s_ior = low
+            # base roughness widened by the coat and specular IOR relative to it: both inverted by
+            # bisection, a chunk of coated points side by side (_flush_coated writes their
+            # columns 7 and 8 when the chunk is full or the points end)
+            CB[_C_RC4, ncoat] = 2 * (gc * gc) * (gc * gc)
+            CB[_C_CW, ncoat] = cw
+            CB[_C_ROUGH, ncoat] = rough
+            CB[_C_TARGET, ncoat] = s_ior
+            CB[_C_CIOR, ncoat] = coat_ior
+            cidx[ncoat] = p
+            ncoat += 1
         out_s[p, 7] = s_rough
         out_s[p, 8] = s_ior if model == 0 else eta_d
         sw_out = 1.0
@@ -2780,8 +2812,13 @@ def _nb_mx_fit(fb, ET, q, R, A, ii, L, model, Hp, Hq, Hc, He, Hi, Hf, order, Dp,
         if nmix == REFIT_CHUNK:
             _flush_mixed(q, ET, cells, RB, nmix, ridges[0], pidx, out_base, out_spec, out_s)
             nmix = 0
+        if ncoat == REFIT_CHUNK:
+            _flush_coated(CB, ncoat, cidx, out_s)
+            ncoat = 0
     if nmix > 0:
         _flush_mixed(q, ET, cells, RB, nmix, ridges[0], pidx, out_base, out_spec, out_s)
+    if ncoat > 0:
+        _flush_coated(CB, ncoat, cidx, out_s)
 
 
 @_nb.njit(**_NJF)
