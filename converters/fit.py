@@ -2358,8 +2358,8 @@ _RPB = _RED + _NMU
 _RPS = _RPB + _NMU
 _RS = _RPS + _NMU
 (_R_ROUGH, _R_EAVG, _R_M, _R_TW, _R_ETA, _R_SW, _R_E, _R_W, _R_MW, _R_A11, _R_A12, _R_A22, _R_DET, _R_RES,
- _R_OK, _R_BEST, _R_BE, _R_BW) = range(_RS, _RS + 18)
-_R_B0 = _RS + 18          # 3 rows each: the fit's colors, the iterate, its F82 part, the sums, the best
+ _R_OK, _R_BEST, _R_BE, _R_BW, _R_J, _R_FJ, _R_K, _R_FK) = range(_RS, _RS + 22)
+_R_B0 = _RS + 22          # 3 rows each: the fit's colors, the iterate, its F82 part, the sums, the best
 _R_S0 = _R_B0 + 3
 _R_XB = _R_S0 + 3
 _R_XS = _R_XB + 3
@@ -2375,14 +2375,23 @@ REFIT_ROWS = _R_BS + 3
 @_nb.njit(**_NJF)
 def _chunk_albedos(ET, cells, RB, nb):
     """Each point's dielectric albedo on the GL nodes (rows _RED) at its candidate's IOR (row _R_E)
-    as its weight (row _R_W) modulates it."""
+    as its weight (row _R_W) modulates it (the table coordinates first, rows _R_J … _R_FK; then a
+    node at a time, the loop over the points inner)."""
     for j in range(nb):
         e = RB[_R_E, j]
         f0 = ((e - 1.0) / (e + 1.0)) ** 2
         eta_eff = mf._nb_f0_to_ior(min(RB[_R_W, j] * f0, 0.99999))
         jr, fj, k, fk = mf._nb_diel_coords(ET.shape[1], ET.shape[2], RB[_R_ROUGH, j], eta_eff)
-        for n in range(_NMU):
-            RB[_RED + n, j] = mf._nb_diel_cell(ET, int(cells[0, n]), cells[1, n], jr, fj, k, fk)
+        RB[_R_J, j] = jr
+        RB[_R_FJ, j] = fj
+        RB[_R_K, j] = k
+        RB[_R_FK, j] = fk
+    for n in range(_NMU):
+        i = int(cells[0, n])
+        fi = cells[1, n]
+        for j in range(nb):
+            RB[_RED + n, j] = mf._nb_diel_cell(ET, i, fi, int(RB[_R_J, j]), RB[_R_FJ, j], int(RB[_R_K, j]),
+                                               RB[_R_FK, j])
 
 
 @_nb.njit(**_NJF)
