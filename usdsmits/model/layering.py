@@ -584,7 +584,7 @@ def _shaped_share(W, a, cat, q):
 
 
 @numba.njit(**_jit)
-def _coat(W, LA, C, st, top, up, bottom, bottom_t, out, trapped, X, XI):
+def _coat(W, LA, C, st, top, up, bottom, bottom_t, out, trapped, lost, FL, X, XI):
     """top.reflected + T↑ ⊗ bottom.reflected ⊗ T↓, and top.T ⊗ bottom_t.T (DESIGN §4), into
     list ``out`` (not yet brought to capacity). T↓ is ``top``'s transmitted lobes, T↑ ``up``'s.
 
@@ -649,6 +649,17 @@ def _coat(W, LA, C, st, top, up, bottom, bottom_t, out, trapped, X, XI):
             out_share += X[ku, q]
         back = min(trapped[q], 1.0 - out_share)
         trapped[q] = min(max(below * back, 0.0), 0.999)
+    for q in range(3):
+        lost[q] = 1.0 - trapped[q]
+    # the diffuse results' Fresnel shaping depends on the down and up lobes alone: per pair,
+    # the flat share off a diffuse beneath (columns 0-2) and off a highlight (3-5)
+    for kd in range(nd):
+        for ku in range(8, 8 + nu):
+            for q in range(3):
+                sd = _shaped_share(W, XI[kd, 0], XI[kd, 1], q)
+                su = _shaped_share(W, XI[ku, 0], XI[ku, 1], q)
+                FL[kd * 8 + ku - 8, q] = 1.0 - 0.5 * (sd + su)
+                FL[kd * 8 + ku - 8, 3 + q] = 1.0 - max(sd, su)
     for kd in range(nd):
         d, dc = XI[kd, 0], XI[kd, 1]
         magnify = 1.0
@@ -665,19 +676,19 @@ def _coat(W, LA, C, st, top, up, bottom, bottom_t, out, trapped, X, XI):
                 if cls == 0:
                     # diffuse light reaching the coat's underside bounces (closed form)
                     bounces = bc == CAT_D or dc == CAT_TD
+                    # in and out through the coat's top: what falls off toward grazing (where
+                    # the coat's reflection grows) takes the Fresnel-shaped diffuse, the rest the
+                    # flat one. Off a diffuse beneath, a path and its reverse are one diffuse
+                    # exchange: half the falloff of each pass; off a highlight, the falloff of
+                    # either pass shapes it
+                    fl = kd * 8 + ku - 8
+                    c0 = 0 if bc == CAT_D else 3
                     for q in range(3):
                         scale = X[kd, q] * X[ku, q]
                         if bounces:
-                            scale = scale / (1.0 - trapped[q])
+                            scale = scale / lost[q]
                         energy = scale * X[kb, q]
-                        # in and out through the coat's top: what falls off toward grazing
-                        # (where the coat's reflection grows) takes the Fresnel-shaped diffuse,
-                        # the rest the flat one. Off a diffuse beneath, a path and its reverse
-                        # are one diffuse exchange: half the falloff of each pass; off a
-                        # highlight, the falloff of either pass shapes it
-                        sd = _shaped_share(W, d, dc, q)
-                        su = _shaped_share(W, u, uc, q)
-                        flat = 1.0 - (0.5 * (sd + su) if bc == CAT_D else max(sd, su))
+                        flat = FL[fl, c0 + q]
                         W[o + R_CPERP + q] = energy * (1.0 - flat) / _DIFFUSE_AVG2
                         W[o + R_CPAR + q] = energy * flat
                     _no_cone(W, o)
@@ -790,7 +801,7 @@ def _same_key(key, keys, at):
 
 @numba.njit(**_jit)
 def _collapse_loop(buf_, off_, strd_, sizes_, modes, P, F_, alive, memo_, W_, LA_, C_, st_, vec_, cached_live_,
-                   X_, XI_, front_only):
+                   X_, XI_, FL_, front_only):
     """The loop over points of :func:`_collapse_points` (scratch arrays from the caller, used
     through :func:`~usdsmits.model.lobes.unmanaged` views).
 
@@ -809,6 +820,8 @@ def _collapse_loop(buf_, off_, strd_, sizes_, modes, P, F_, alive, memo_, W_, LA
     vec, memo, F, cached_live = unmanaged(vec_), unmanaged(memo_), unmanaged(F_), unmanaged(cached_live_)
     X, XI = unmanaged(X_), unmanaged(XI_)
     trapped = vec[0:3]
+    lost = vec[3:6]
+    FL = unmanaged(FL_)
     n_layers = modes.size
     E = LB.ENTRIES_PER_LAYER
     e_n, e_t = n_layers * E, n_layers * E + 1
@@ -946,12 +959,12 @@ def _collapse_loop(buf_, off_, strd_, sizes_, modes, P, F_, alive, memo_, W_, LA
             if modes[l] == 0:
                 new_front, new_back = _LF, _LB
             else:
-                _coat(W, LA, C, st, _LF, _LB, front, front, _NF, trapped, X, XI)
+                _coat(W, LA, C, st, _LF, _LB, front, front, _NF, trapped, lost, FL, X, XI)
                 _to_capacity(W, LA, C, st, _NF)
                 new_front, new_back = _NF, _NB
                 if not front_only:
                     # seen from below: the stack beneath lies on top of this layer's back face
-                    _coat(W, LA, C, st, back, front, _LB, _LB, _NB, trapped, X, XI)
+                    _coat(W, LA, C, st, back, front, _LB, _LB, _NB, trapped, lost, FL, X, XI)
                     _to_capacity(W, LA, C, st, _NB)
             if alpha == 1.0:
                 # α·L + (1 − α)·below is L, exactly
@@ -1108,8 +1121,8 @@ def _collapse_points(buf, meta, comps, modes, P, like, front_only, scratch):
     st = np.zeros(3, dtype=np.int64)
     _collapse_loop(buf, off, strd, sizes, modes, P, F, alive, memo, W,
                    np.zeros(_N_LISTS * N_CATS * _MAXN, dtype=np.int64), np.zeros(_N_LISTS * N_CATS, dtype=np.int64),
-                   st, np.zeros(3), np.zeros((n_layers, N_CATS), dtype=np.bool_), np.zeros((32, 5)),
-                   np.zeros((32, 2), dtype=np.int64), front_only)
+                   st, np.zeros(6), np.zeros((n_layers, N_CATS), dtype=np.bool_), np.zeros((32, 5)),
+                   np.zeros((32, 2), dtype=np.int64), np.zeros((64, 6)), front_only)
     if st[2]:
         return F[:0, :P], F, 0, slot_row, slot_frame, face_normal, 3, -1
     # the layout: occupied slots (a lobe at some point) in slot order, each preceded by its
