@@ -2549,9 +2549,48 @@ def _refit_mixed_chunk(q, ET, cells, RB, nb, ridge):
 
 
 @_nb.njit(**_NJF)
-def _flush_mixed(q, ET, cells, RB, nb, ridge, pidx, out_base, out_spec, out_s):
-    """:func:`_refit_mixed_chunk` of the chunk's points, written to their rows of the fit's outputs
-    (``pidx``: the points): base and specular colors, specular IOR and weight."""
+def _chunk_source_albedo(Dp, Dq, Hc, Hp, Hq, g2021, fx, log_p_min, log_p_step, TA, TB, ln_peak, pidx, RB, nb):
+    """:func:`_albedo_point` of the chunk's points (``pidx``) into rows _RA, the loops over the
+    points inner (a highlight's table row first, rows _R_J, _R_FJ; then a GL node at a time),
+    each value's arithmetic that of :func:`_albedo_point`."""
+    n_p = TA.shape[0]
+    for j in range(nb):
+        i = pidx[j]
+        for n in range(_NMU):
+            for c in range(3):
+                RB[_RA + c * _NMU + n, j] = Dp[i, c] * g2021[n] + Dq[i, c]
+    for h in range(Hc.shape[0]):
+        for j in range(nb):
+            half = math.radians(Hc[h, pidx[j]]) * 0.5
+            sh = math.sin(half)
+            pk = ln_peak / (sh * sh) if sh != 0.0 else 1e300
+            lp = math.log(max(pk, 1e-300))
+            fp = min(max((lp - log_p_min) / log_p_step, 0.0), n_p - 1 - 1e-9)
+            RB[_R_J, j] = int(fp)
+            RB[_R_FJ, j] = fp - math.floor(fp)
+        for n in range(_NMU):
+            k = int(fx[n])
+            a = fx[n] - k
+            for j in range(nb):
+                i = pidx[j]
+                jt = int(RB[_R_J, j])
+                b = RB[_R_FJ, j]
+                A = ((1 - a) * (1 - b) * TA[jt, k] + a * (1 - b) * TA[jt, k + 1] + (1 - a) * b * TA[jt + 1, k]
+                     + a * b * TA[jt + 1, k + 1])
+                B = ((1 - a) * (1 - b) * TB[jt, k] + a * (1 - b) * TB[jt, k + 1] + (1 - a) * b * TB[jt + 1, k]
+                     + a * b * TB[jt + 1, k + 1])
+                for c in range(3):
+                    cp = Hp[h, i, c]
+                    RB[_RA + c * _NMU + n, j] += cp * A + (Hq[h, i, c] - cp) * B
+
+
+@_nb.njit(**_NJF)
+def _flush_mixed(q, ET, cells, RB, nb, ridge, pidx, out_base, out_spec, out_s, Dp, Dq, Hc, Hp, Hq, g2021, afx, alp0,
+                 alps, TA, TB, ln_peak):
+    """The chunk's source albedo (:func:`_chunk_source_albedo`) and :func:`_refit_mixed_chunk`,
+    written to their rows of the fit's outputs (``pidx``: the points): base and specular colors,
+    specular IOR and weight."""
+    _chunk_source_albedo(Dp, Dq, Hc, Hp, Hq, g2021, afx, alp0, alps, TA, TB, ln_peak, pidx, RB, nb)
     _refit_mixed_chunk(q, ET, cells, RB, nb, ridge)
     for j in range(nb):
         p = pidx[j]
@@ -2788,21 +2827,21 @@ def _nb_mx_fit(fb, ET, q, R, A, ii, L, model, Hp, Hq, Hc, He, Hi, Hf, order, Dp,
             # the albedo refit (module docstring): OpenPBR's colors refitted to the source's albedo over
             # the view cosines (the closed form above matches the highlight's energy as a whole; the
             # albedo figure weighs each view cosine, grazing ones included)
-            _albedo_point(Dp, Dq, Hc, Hp, Hq, g2021, afx, alp0, alps, TA, TB, ln_peak, p, a_p)
             _schlick_nodes(ST, cells, rough, nodes)
             eavg = mf._nb_ggx_albedo_avg(R, A, rough)
             for c in range(3):
                 bcol[c] = out_base[p, c]
                 scol[c] = out_spec[p, c]
             if m >= 1 - 1e-9:
+                _albedo_point(Dp, Dq, Hc, Hp, Hq, g2021, afx, alp0, alps, TA, TB, ln_peak, p, a_p)
                 sw_out = _refit_metal(a_p, q, nodes, eavg, max(sw_out, 1e-4), bcol, scol, lsq, ridges[1], x6, x3)
             else:
-                # a partly metallic point joins the chunk refitted side by side (_refit_mixed_chunk),
-                # which writes its colors, IOR and weight when the chunk is full or the points end
+                # a partly metallic point joins the chunk refitted side by side (_flush_mixed: its
+                # source albedo and _refit_mixed_chunk), which writes its colors, IOR and weight
+                # when the chunk is full or the points end
                 j = nmix
                 for n in range(nmu):
                     for c in range(3):
-                        RB[_RA + c * _NMU + n, j] = a_p[n, c]
                         RB[_RSN + c * _NMU + n, j] = nodes[c, n]
                 for c in range(3):
                     RB[_R_B0 + c, j] = bcol[c]
@@ -2819,13 +2858,15 @@ def _nb_mx_fit(fb, ET, q, R, A, ii, L, model, Hp, Hq, Hc, He, Hi, Hf, order, Dp,
             _put3(out_spec, p, (scol[0], scol[1], scol[2]))
         out_s[p, 9] = sw_out
         if nmix == REFIT_CHUNK:
-            _flush_mixed(q, ET, cells, RB, nmix, ridges[0], pidx, out_base, out_spec, out_s)
+            _flush_mixed(q, ET, cells, RB, nmix, ridges[0], pidx, out_base, out_spec, out_s, Dp, Dq, Hc, Hp, Hq,
+                         g2021, afx, alp0, alps, TA, TB, ln_peak)
             nmix = 0
         if ncoat == REFIT_CHUNK:
             _flush_coated(CB, ncoat, cidx, out_s)
             ncoat = 0
     if nmix > 0:
-        _flush_mixed(q, ET, cells, RB, nmix, ridges[0], pidx, out_base, out_spec, out_s)
+        _flush_mixed(q, ET, cells, RB, nmix, ridges[0], pidx, out_base, out_spec, out_s, Dp, Dq, Hc, Hp, Hq,
+                         g2021, afx, alp0, alps, TA, TB, ln_peak)
     if ncoat > 0:
         _flush_coated(CB, ncoat, cidx, out_s)
 
