@@ -1042,37 +1042,23 @@ def _put_lobe(W, a, s, i, F, memo):
             F[f + q, i] = 0.0
 
 
-@numba.njit(**_jit)
-def _fill_empty(s, P, alive_, F_):
-    """:func:`_put_empty` at every point where slot ``s`` holds no lobe."""
-    alive, F = unmanaged(alive_), unmanaged(F_)
-    for i in range(P):
-        if not alive[s, i]:
-            _put_empty(s, i, F)
-
-
-@numba.njit(**_jit)
-def _put_empty(s, i, F):
-    """Slot ``s`` at point ``i`` where it holds no lobe: black, a valid frame (+z, +x) and
-    exponents inside the tables."""
-    r = _full_row(s)
-    for q in range(LY.FRAME_ROWS + LY.FIELDS_PER_SLOT):
-        F[r + q, i] = 0.0
-    F[r + 2, i] = 1.0
-    F[r + 3, i] = 1.0
-    f = r + 6
+@numba.njit(**_inline)
+def _empty_field(s, q):
+    """Field q of slot ``s`` where it holds no lobe: black, exponents inside the tables."""
     kind = LY.SLOT_KIND[s % LY.SLOTS_PER_FACE]
     if kind == LY.KIND_HIGHLIGHT:
-        F[f + LY.F_P_T, i] = LB.P_EMPTY
-        F[f + LY.F_P_B, i] = LB.P_EMPTY
-        F[f + LY.F_TABLE, i] = _EMPTY_COORD
-        F[f + LY.F_ETA, i] = _EMPTY_COORD
+        if q == LY.F_P_T or q == LY.F_P_B:
+            return LB.P_EMPTY
+        if q == LY.F_TABLE or q == LY.F_ETA:
+            return _EMPTY_COORD
     elif kind == LY.KIND_TRANSMITTED_HIGHLIGHT:
-        F[f + LY.F_P_T, i] = LB.P_EMPTY
-        F[f + LY.F_P_B, i] = LB.P_EMPTY
-        F[f + LY.F_ETA, i] = 1.0
-        F[f + LY.F_TABLE, i] = _EMPTY_COORD
-        F[_extra_row(s), i] = LB.P_EMPTY
+        if q == LY.F_P_T or q == LY.F_P_B:
+            return LB.P_EMPTY
+        if q == LY.F_ETA:
+            return 1.0
+        if q == LY.F_TABLE:
+            return _EMPTY_COORD
+    return 0.0
 
 
 @numba.njit(**_jit)
@@ -1134,8 +1120,6 @@ def _collapse_points(buf, meta, comps, modes, P, like, front_only, scratch):
             if alive[s, i]:
                 occupied[s] = True
                 break
-        if occupied[s]:
-            _fill_empty(s, P, alive, F)
     founder = np.full(LY.N_SLOTS, -1, dtype=np.int64)  # slot whose frame rows each slot uses
     defined = np.zeros((LY.N_SLOTS, P), dtype=np.bool_)
     for s in range(LY.N_SLOTS):
@@ -1179,23 +1163,29 @@ def _collapse_points(buf, meta, comps, modes, P, like, front_only, scratch):
             n_rows += LY.FIELDS_PER_SLOT
     out = np.empty((n_rows, P), dtype=like.dtype)
     for r in range(LY.FACE_ROWS):
-        _copy_row(F, r, out, r, P)
+        for i in range(P):
+            out[r, i] = F[r, i]
     for s in range(LY.N_SLOTS):
         if occupied[s]:
             r = _full_row(s)
+            # where the slot holds no lobe: black, a valid frame (+z, +x) and exponents inside
+            # the tables (written here, not into the full layout first)
             if founder[s] == s:
                 for q in range(LY.FRAME_ROWS):
-                    _copy_row(F, r + q, out, slot_frame[s] + q, P)
+                    _copy_where(F, r + q, out, slot_frame[s] + q, P, defined, s, 1.0 if q == 2 or q == 3 else 0.0)
             for q in range(LY.FIELDS_PER_SLOT):
-                _copy_row(F, r + LY.FRAME_ROWS + q, out, slot_row[s] + q, P)
+                _copy_where(F, r + LY.FRAME_ROWS + q, out, slot_row[s] + q, P, alive, s, _empty_field(s, q))
+            if LY.SLOT_KIND[s % LY.SLOTS_PER_FACE] == LY.KIND_TRANSMITTED_HIGHLIGHT:
+                _copy_where(F, _extra_row(s), F, _extra_row(s), P, alive, s, LB.P_EMPTY)
     return out, F, n_rows, slot_row, slot_frame, face_normal, 0, -1
 
 
 @numba.njit(**_jit)
-def _copy_row(src_, r, dst_, q, P):
-    src, dst = unmanaged(src_), unmanaged(dst_)
+def _copy_where(src_, r, dst_, q, P, mask_, s, value):
+    """Row ``r`` of ``src`` into row ``q`` of ``dst`` where ``mask[s]``, ``value`` elsewhere."""
+    src, dst, mask = unmanaged(src_), unmanaged(dst_), unmanaged(mask_)
     for i in range(P):
-        dst[q, i] = src[r, i]
+        dst[q, i] = src[r, i] if mask[s, i] else value
 
 
 def _vector_entry(value, name, layer=None):
