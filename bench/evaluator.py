@@ -12,7 +12,9 @@ Figures (N = 10⁶ directions, float32, medians of repeated runs):
   ``DRJIT_LIBLLVM_PATH``). It runs in a subprocess, so a crash of drjit's
   backend is reported as a line, not fatal.
 
-Run: ``python bench/evaluator.py [--n 1000000] [--repeat 7]``.
+Run: ``python bench/evaluator.py [--n 1000000] [--repeat 7] [--cpu-clock]``. ``--cpu-clock`` times the
+numba figures in process CPU seconds instead of wall seconds (a loaded shared machine: wall time counts the
+waits; at two threads CPU time counts both threads, so those figures are per CPU second, not per second).
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import json
 import math
 import os
 import sys
+import time
 
 import numba
 import numpy as np
@@ -123,8 +126,11 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=1_000_000)
     ap.add_argument("--repeat", type=int, default=7)
+    ap.add_argument("--cpu-clock", action="store_true", help="time in process CPU seconds, not wall seconds")
     ap.add_argument("--mitsuba-child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    clock = time.process_time if args.cpu_clock else time.perf_counter
+    clock_name = "process_cpu" if args.cpu_clock else "wall"
     n = args.n
     rng = np.random.default_rng(0)
     wo = directions(rng, n)
@@ -145,22 +151,20 @@ def main(argv=None):
         numba.set_num_threads(threads)
         for name, lobes in (("shared", shared), ("per_point", per_point)):
             args_k = lobes.kernel_args()
-            t = median_time(lambda: kernels.eval_pdf_chunked(*args_k, *soa_o, *soa_i, out[0], out[1], out[2],
-                                                             out[3], False), args.repeat)
-            emit(figure="eval", level="kernel", lobes=name, threads=threads, n=n, mevals_per_s=n / t / 1e6)
-            t = median_time(lambda: kernels.eval_pdf_chunked(*args_k, *soa_o, *soa_i, out[0], out[1], out[2],
-                                                             out[3], True), args.repeat)
-            emit(figure="eval_pdf", level="kernel", lobes=name, threads=threads, n=n, mevals_per_s=n / t / 1e6)
-            t = median_time(lambda: kernels.eval_pdf_points(*args_k, *soa_o, *soa_i, out[0], out[1], out[2],
-                                                            out[3], False), args.repeat)
-            emit(figure="eval", level="kernel_per_point_loop", lobes=name, threads=threads, n=n,
-                 mevals_per_s=n / t / 1e6)
-            t = median_time(lambda: us.eval_bsdf(lobes, wo, wi), args.repeat)
-            emit(figure="eval", level="api", lobes=name, threads=threads, n=n, mevals_per_s=n / t / 1e6)
-            t = median_time(lambda: kernels.sample_points(*args_k, *soa_o, *soa_u, *samp), args.repeat)
-            emit(figure="sample", level="kernel", lobes=name, threads=threads, n=n, msamples_per_s=n / t / 1e6)
-            t = median_time(lambda: us.sample_bsdf(lobes, wo, u), args.repeat)
-            emit(figure="sample", level="api", lobes=name, threads=threads, n=n, msamples_per_s=n / t / 1e6)
+
+            def timed(fn, figure, level, key="mevals_per_s"):
+                t = median_time(fn, args.repeat, clock)
+                emit(figure=figure, level=level, lobes=name, threads=threads, n=n, clock=clock_name,
+                     **{key: n / t / 1e6})
+            timed(lambda: kernels.eval_pdf_chunked(*args_k, *soa_o, *soa_i, out[0], out[1], out[2], out[3], False),
+                  "eval", "kernel")
+            timed(lambda: kernels.eval_pdf_chunked(*args_k, *soa_o, *soa_i, out[0], out[1], out[2], out[3], True),
+                  "eval_pdf", "kernel")
+            timed(lambda: kernels.eval_pdf_points(*args_k, *soa_o, *soa_i, out[0], out[1], out[2], out[3], False),
+                  "eval", "kernel_per_point_loop")
+            timed(lambda: us.eval_bsdf(lobes, wo, wi), "eval", "api")
+            timed(lambda: kernels.sample_points(*args_k, *soa_o, *soa_u, *samp), "sample", "kernel", "msamples_per_s")
+            timed(lambda: us.sample_bsdf(lobes, wo, u), "sample", "api", "msamples_per_s")
     if not args.mitsuba_child:
         t = median_time(lambda: numpy_eval(params, wo, wi), max(3, args.repeat // 2))
         emit(figure="numpy_eval_peer", n=n, mevals_per_s=n / t / 1e6)
