@@ -2427,31 +2427,43 @@ def _chunk_candidate(q, RB, nb, lam):
         det = a11 * a22 - RB[_R_A12, j] * RB[_R_A12, j]
         RB[_R_DET, j] = 1e-300 if abs(det) < 1e-300 else det
     for it in range(2):
-        for ch in range(3):
-            for j in range(nb):
+        # the three channels in one pass over the nodes (independent sums, each in the nodes' order)
+        for j in range(nb):
+            for ch in range(3):
                 RB[_R_R1 + ch, j] = 0.0
                 RB[_R_R2 + ch, j] = 0.0
-            if it == 0:
-                for n in range(_NMU):
-                    for j in range(nb):
-                        rhs = RB[_RA + ch * _NMU + n, j] - RB[_R_MW, j] * RB[_RG + ch * _NMU + n, j]
-                        RB[_R_R1 + ch, j] += RB[_RPB + n, j] * rhs
-                        RB[_R_R2 + ch, j] += RB[_RPS + n, j] * rhs
-            else:
-                # (the F82 part of the first iterate's colors)
+        if it == 0:
+            for n in range(_NMU):
                 for j in range(nb):
+                    mw = RB[_R_MW, j]
+                    u = RB[_RPB + n, j]
+                    v = RB[_RPS + n, j]
+                    for ch in range(3):
+                        rhs = RB[_RA + ch * _NMU + n, j] - mw * RB[_RG + ch * _NMU + n, j]
+                        RB[_R_R1 + ch, j] += u * rhs
+                        RB[_R_R2 + ch, j] += v * rhs
+        else:
+            # (the F82 part of the first iterate's colors)
+            for j in range(nb):
+                for ch in range(3):
                     z, fm = _f82_moments(RB[_R_XB + ch, j], RB[_R_XS + ch, j], RB[_R_EAVG, j])
                     RB[_R_Z + ch, j] = z
                     RB[_R_FM + ch, j] = fm
-                for n in range(_NMU):
-                    for j in range(nb):
-                        s0n = RB[_RSN + n, j]
-                        rhs = RB[_RA + ch * _NMU + n, j] - RB[_R_MW, j] * (
-                            RB[_RSN + _NMU + n, j] - RB[_R_Z + ch, j] * RB[_RSN + 2 * _NMU + n, j]
-                            + RB[_R_FM + ch, j] * (1 - s0n))
-                        RB[_R_R1 + ch, j] += RB[_RPB + n, j] * rhs
-                        RB[_R_R2 + ch, j] += RB[_RPS + n, j] * rhs
-            for j in range(nb):
+            for n in range(_NMU):
+                for j in range(nb):
+                    mw = RB[_R_MW, j]
+                    u = RB[_RPB + n, j]
+                    v = RB[_RPS + n, j]
+                    s0n = RB[_RSN + n, j]
+                    s1n = RB[_RSN + _NMU + n, j]
+                    s2n = RB[_RSN + 2 * _NMU + n, j]
+                    for ch in range(3):
+                        rhs = RB[_RA + ch * _NMU + n, j] - mw * (s1n - RB[_R_Z + ch, j] * s2n
+                                                                 + RB[_R_FM + ch, j] * (1 - s0n))
+                        RB[_R_R1 + ch, j] += u * rhs
+                        RB[_R_R2 + ch, j] += v * rhs
+        for j in range(nb):
+            for ch in range(3):
                 xb, xs = _solve2(RB[_R_R1 + ch, j] + lam * RB[_R_B0 + ch, j], RB[_R_R2 + ch, j] + lam * RB[_R_S0 + ch, j],
                                  RB[_R_A11, j], RB[_R_A12, j], RB[_R_A22, j], RB[_R_DET, j])
                 RB[_R_XB + ch, j] = xb
