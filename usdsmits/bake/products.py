@@ -438,11 +438,17 @@ def _distinct_texels(inputs, n):
 def _stack_rows(stack, n, inputs, idx):
     """The stack at the points ``idx`` (indices or a slice; its varying ``inputs`` gathered,
     constants kept)."""
-    from usdsmits.model.layering import Layer, Stack
-
     per = {}
     for owner, name, a in inputs:
         per.setdefault(owner, {})[name] = np.ascontiguousarray(a[idx])
+    return _stack_with(stack, per)
+
+
+def _stack_with(stack, per):
+    """``stack`` with some inputs replaced: ``per[owner][name]`` (owner a layer index, or -1 for
+    the stack's own inputs; names as in :func:`_stack_inputs`)."""
+    from usdsmits.model.layering import Layer, Stack
+
     layers = []
     for q, layer in enumerate(stack.layers):
         mine = per.get(q, {})
@@ -455,6 +461,23 @@ def _stack_rows(stack, n, inputs, idx):
     return Stack(layers, emissive_color=own.get("emissive_color", stack.emissive_color),
                  opacity=own.get("opacity", stack.opacity), opacity_threshold=stack.opacity_threshold,
                  displacement=own.get("displacement", stack.displacement))
+
+
+def _one_valued(stack, inputs, n):
+    """``(stack, inputs)`` with the per-texel inputs that hold one value at every texel (bit for
+    bit; the tangent of every layer of a bake is the texels' one frame, say) given as that value,
+    so that the collapse makes their frames once instead of per texel (the same numbers: the
+    collapse is pointwise). Unchanged when every input is one-valued (the run is then fitted as
+    one distinct texel, :func:`_distinct_texels`) or none is."""
+    same, varying = {}, []
+    for owner, name, a in inputs:
+        if _same_rows(np.ascontiguousarray(a.reshape(n, -1), np.float64)):
+            same.setdefault(owner, {})[name] = np.array(a[0])
+        else:
+            varying.append((owner, name, a))
+    if not same or not varying:
+        return stack, inputs
+    return _stack_with(stack, same), varying
 
 
 def _fit_stack(stack, m):
@@ -491,7 +514,7 @@ def _fit_distinct(stack, m, put):
     EVAL_BLOCK distinct texels; returns the strings.  The values go to ``put(key, values, rows,
     inv)``: ``values`` of the texels ``rows`` (a slice of the m) as they are, or with ``inv`` (then
     ``rows`` is None) the distinct texels' values, texel ``i`` taking row ``inv[i]``."""
-    inputs = _stack_inputs(stack, m)
+    stack, inputs = _one_valued(stack, _stack_inputs(stack, m), m)
     groups = _distinct_texels(inputs, m)
     strings: dict[str, str] = {}
     if groups is None and m <= EVAL_BLOCK:
