@@ -651,6 +651,20 @@ def _coat(W, LA, C, st, top, up, bottom, bottom_t, out, trapped, lost, FL, X, XI
         trapped[q] = min(max(below * back, 0.0), 0.999)
     for q in range(3):
         lost[q] = 1.0 - trapped[q]
+    # diffuse results of one frame (the coat's own diffuse and every lobe beneath sharing it):
+    # :func:`_to_capacity` would add them up in list order into a copy of the first, so they
+    # are added up here as they are made (d_first: the first, d_sum: the sum, once there are
+    # two; path: a record each path's colors are made in)
+    fuse = True
+    ref = LA[_at(out, CAT_D, 0)] if C[out * N_CATS + CAT_D] > 0 else XI[16, 0]
+    for kb in range(16, 16 + nb):
+        for f in range(R_N, R_N + 6):
+            if W[XI[kb, 0] + f] != W[ref + f]:
+                fuse = False
+    d_first = d_sum = path = -1
+    if fuse:
+        d_first = LA[_at(out, CAT_D, 0)] if C[out * N_CATS + CAT_D] > 0 else -1
+        path = _alloc(st)
     # the diffuse results' Fresnel shaping depends on the down and up lobes alone: per pair,
     # the flat share off a diffuse beneath (columns 0-2) and off a highlight (3-5)
     for kd in range(nd):
@@ -672,7 +686,7 @@ def _coat(W, LA, C, st, top, up, bottom, bottom_t, out, trapped, lost, FL, X, XI
                 u, uc = XI[ku, 0], XI[ku, 1]
                 cls = min(_CLASS[dc], _CLASS[bc], _CLASS[uc])
                 cat = CAT_D + cls
-                o = _alloc(st)
+                o = path if cls == 0 and fuse else _alloc(st)
                 if cls == 0:
                     # diffuse light reaching the coat's underside bounces (closed form)
                     bounces = bc == CAT_D or dc == CAT_TD
@@ -692,6 +706,22 @@ def _coat(W, LA, C, st, top, up, bottom, bottom_t, out, trapped, lost, FL, X, XI
                         W[o + R_CPERP + q] = energy * (1.0 - flat) / _DIFFUSE_AVG2
                         W[o + R_CPAR + q] = energy * flat
                     _no_cone(W, o)
+                    if fuse:
+                        if not _alive(W, o):
+                            continue
+                        if d_first < 0:
+                            # the first diffuse result: a record of its own, b's frame
+                            d_first = o
+                            _finish(W, LA, C, st, o, b, cat, out)
+                            path = _alloc(st)
+                            continue
+                        if d_sum < 0:
+                            d_sum = _alloc(st)
+                            for f in range(N_REC):
+                                W[d_sum + f] = W[d_first + f]
+                        for q in range(6):
+                            W[d_sum + q] = W[d_sum + q] + W[o + q]
+                        continue
                 else:
                     for q in range(6):
                         W[o + q] = W[d + q] * W[b + q] * W[u + q]
@@ -724,6 +754,10 @@ def _coat(W, LA, C, st, top, up, bottom, bottom_t, out, trapped, lost, FL, X, XI
                 W[o + R_ETA] = W[b + R_ETA]
                 W[o + R_FP] = W[d + R_FP]
             _finish(W, LA, C, st, o, b, cat, out)
+    if d_sum >= 0:
+        _no_cone(W, d_sum)
+        LA[_at(out, CAT_D, 0)] = d_sum
+        C[out * N_CATS + CAT_D] = 1
 
 
 @numba.njit(**_inline)
