@@ -397,7 +397,7 @@ def _key(cat, W, a):
     return -(W[a + R_PT] * W[a + R_PB])
 
 
-@numba.njit(**_jit)
+@numba.njit(**_inline)
 def _cone(W, a):
     """Cone angle (degrees) of the geometric mean exponent (kept in the record; for an
     isotropic lobe it is also the cone of p_t and p_b)."""
@@ -1035,7 +1035,7 @@ def _table_coord(p, memo, k):
     return memo[k, 1]
 
 
-@numba.njit(**_jit)
+@numba.njit(**_inline)
 def _put_lobe(W, a, s, i, F, memo):
     """Lobe record ``a`` as slot ``s`` at point ``i`` of the full layout (rows of
     :mod:`usdsmits.model.layout`: colors, exponents, η, table coordinate), its frame in the
