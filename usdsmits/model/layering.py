@@ -547,7 +547,7 @@ def _over(W, LA, C, st, top, below, alpha, out):
         C[out * N_CATS + cat] = m
 
 
-@numba.njit(**_jit)
+@numba.njit(**_inline)
 def _operands(W, LA, C, lst, c0, c1, X, XI, base):
     """Gather the lobes of categories c0..c1−1 of list ``lst`` as operands of the coat's paths
     (at rows base…): record address and category, their average colors and sin²(c/2) along
