@@ -146,7 +146,7 @@ def _check(name, kind, value, low, high, low_inclusive):
             raise SmitsError(f"{label}: expected an RGB color (3,) or (N, 3), got shape {arr.shape}")
     elif arr.ndim > 1:
         raise SmitsError(f"{label}: expected a scalar or an (N,) array, got shape {arr.shape}")
-    if arr.size >= _COMPILED_CHECK_SIZE and not _first_problem(
+    if arr.size >= _COMPILED_CHECK_SIZE and not _any_bad_value(
             arr.reshape(-1), -_INF if low is None else float(low), _INF if high is None else float(high),
             bool(low_inclusive)):
         return arr                            # one compiled pass found nothing to report
@@ -166,12 +166,12 @@ def _check(name, kind, value, low, high, low_inclusive):
     return arr
 
 
-#: Arrays of at least this many values are checked by :func:`_first_problem` (small ones by numpy).
+#: Arrays of at least this many values are checked by :func:`_any_bad_value` (small ones by numpy).
 _COMPILED_CHECK_SIZE = 4096
 
 
 @numba.njit(cache=True, nogil=True)
-def _first_problem(flat, low, high, low_inclusive):
+def _any_bad_value(flat, low, high, low_inclusive):
     """True when some value is NaN, infinite, below ``low`` (at or below when not
     ``low_inclusive``) or above ``high``: the checks :func:`_check` reports, in one pass (blocks
     of 4096 values without branches, so that they vectorize)."""
