@@ -235,8 +235,13 @@ def _avg(cat, W, a, q):
 @numba.njit(**_inline)
 def _energy(cat, W, a):
     """View-independent energy of a lobe: luminance of its average color (DESIGN §3)."""
-    cp0, cp1, cp2 = W[a + R_CPERP], W[a + R_CPERP + 1], W[a + R_CPERP + 2]
-    cq0, cq1, cq2 = W[a + R_CPAR], W[a + R_CPAR + 1], W[a + R_CPAR + 2]
+    return _energy_of(cat, W[a + R_CPERP], W[a + R_CPERP + 1], W[a + R_CPERP + 2], W[a + R_CPAR],
+                      W[a + R_CPAR + 1], W[a + R_CPAR + 2], W[a + R_ETA])
+
+
+@numba.njit(**_inline)
+def _energy_of(cat, cp0, cp1, cp2, cq0, cq1, cq2, eta):
+    """:func:`_energy` of a lobe's C⊥, C∥ and η (η read only by transmitted highlights)."""
     if cat == CAT_D:
         return (_LUM0 * (cp0 * _DIFFUSE_AVG2 + cq0) + _LUM1 * (cp1 * _DIFFUSE_AVG2 + cq1)
                 + _LUM2 * (cp2 * _DIFFUSE_AVG2 + cq2))
@@ -245,7 +250,7 @@ def _energy(cat, W, a):
     lum = (_LUM0 * (cp0 + (cq0 - cp0) / 21.0) + _LUM1 * (cp1 + (cq1 - cp1) / 21.0)
            + _LUM2 * (cp2 + (cq2 - cp2) / 21.0))
     if cat >= CAT_TS:
-        e = min(W[a + R_ETA], 1.0)
+        e = min(eta, 1.0)
         lum *= e * e
     return lum
 
@@ -1476,10 +1481,12 @@ def _merge_lobe_arrays(cat, a_cp, a_cq, a_n, a_t, a_pt, a_pb, a_eta, a_fp, b_cp,
 
 @numba.njit(**_jit)
 def _energy_lobe_arrays(cat, cp, cq, nn, tt, pt, pb, eta, fp, out):
-    W = np.empty(N_REC)
+    """:func:`_energy` of a Lobe's arrays (broadcast to the points; the arguments of
+    :func:`_load_record`), point by point, from the colors and η alone (no record built)."""
+    transmitted = cat == CAT_TS or cat == CAT_TR
     for i in range(out.shape[0]):
-        _load_record(W, 0, i, cat, cp, cq, nn, tt, pt, pb, eta, fp)
-        out[i] = _energy(cat, W, 0)
+        out[i] = _energy_of(cat, cp[i, 0], cp[i, 1], cp[i, 2], cq[i, 0], cq[i, 1], cq[i, 2],
+                            eta[i] if transmitted else 1.0)
 
 
 _ZERO1 = np.zeros(1)
