@@ -77,11 +77,10 @@ import sys
 import time
 from dataclasses import dataclass, field
 
-import numba
 import numpy as np
 
 from usdsmits.bake.products import AO_DISTANCE, SUPERSAMPLE, check_products
-from usdsmits.conversion import _is_constant
+from usdsmits.conversion import _is_constant, _repeats_first_row
 from usdsmits.errors import SmitsError
 
 __all__ = ["BakeSettings", "BakeReport", "bake", "merge", "standin_path", "TILE_TEXELS", "MAX_RESOLUTION"]
@@ -460,7 +459,8 @@ def _rows_bitwise_equal(v):
     v = np.ascontiguousarray(v)
     if v.shape[0] <= 1 or v.dtype.itemsize not in (4, 8):
         return False
-    return bool(_rows_identical(v.reshape(v.shape[0], -1).view(np.uint32 if v.dtype.itemsize == 4 else np.uint64)))
+    bits = v.reshape(-1).view(np.uint32 if v.dtype.itemsize == 4 else np.uint64)
+    return bool(_repeats_first_row(bits, v.size // v.shape[0]))
 
 
 class _Results:
@@ -886,17 +886,6 @@ class _TextureWriter:
                 raise SmitsError(f"{txp}: make_texture failed: {oiio.geterror()}")
             os.replace(ttmp, txp)
             self.written.append(txp)
-
-
-@numba.njit(cache=True, nogil=True)
-def _rows_identical(bits):
-    """Every row of the (N, C) integer view ``bits`` equal to the first (bit for bit)."""
-    n, c = bits.shape
-    for i in range(1, n):
-        for k in range(c):
-            if bits[i, k] != bits[0, k]:
-                return False
-    return True
 
 
 def _constants_folded(arrays, count, colors=()):

@@ -419,13 +419,8 @@ def _distinct_texels(inputs, n):
     are more than :data:`DISTINCT_SHARE` of the texels."""
     if not inputs or n < 2:
         return None
-    keyed = []
-    for _o, _name, a in inputs:
-        a2 = np.ascontiguousarray(a.reshape(n, -1), np.float64)
-        if not _same_rows(a2):          # a per-point array of one value (a frame) tells no texels apart
-            keyed.append(a2)
-    if not keyed:
-        return np.zeros(1, np.int64), np.zeros(n, np.int64)
+    # inputs of one value at every texel already left the key (_one_valued), unless all are
+    keyed = [np.ascontiguousarray(a.reshape(n, -1), np.float64) for _o, _name, a in inputs]
     bits = np.concatenate(keyed, axis=1).view(np.uint64)
     rep = np.empty(n, np.int64)
     inv = np.empty(n, np.int64)
